@@ -1,0 +1,77 @@
+"""Safe numerics, in one place (STYLE 8).
+
+Every guard is a "double where": the unsafe branch is fed a harmless argument so
+neither its value nor its derivative can be inf/NaN, and the outer ``where``
+selects. ``jnp.where`` over a branch that computes inf would otherwise put NaN
+into gradients (0 * inf).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+# Below this argument g(x) = exp(-1/x) < 1e-260: 0 in float32 and negligible in
+# float64, and exp(-1/x)/x**2 (its derivative) would overflow to 0*inf for x -> 0+.
+_G_XMIN = 1.0 / 600.0
+
+
+def safe_div(a, b):
+    """a / b, with 0 (and a zero gradient) where b == 0."""
+    zero = b == 0
+    return jnp.where(zero, 0.0, a / jnp.where(zero, 1.0, b))
+
+
+def safe_log(x):
+    """log(x) for x > 0, 0 elsewhere (callers flag x <= 0 as an event)."""
+    ok = x > 0
+    return jnp.where(ok, jnp.log(jnp.where(ok, x, 1.0)), 0.0)
+
+
+def sig(x, a, eps=0.0):
+    """sig(x)^a = sgn(x)|x|^a (paper, after (38)).
+
+    ``eps == 0`` (Python float, static) is the exact law: its derivative at x = 0
+    is infinite for a < 1; we return the subgradient 0 there. ``eps > 0`` is the
+    optional smoothing x (x^2 + eps^2)^((a-1)/2), smooth everywhere, used only
+    when asked for (DESIGN 7).
+    """
+    if eps > 0.0:
+        return x * (x * x + eps * eps) ** ((a - 1.0) / 2.0)
+    nz = x != 0
+    xs = jnp.where(nz, x, 1.0)
+    return jnp.where(nz, jnp.sign(xs) * jnp.abs(xs) ** a, 0.0)
+
+
+def g(x):
+    """Eq. (28): g(x) = exp(-1/x) for x > 0, else 0."""
+    pos = x > _G_XMIN
+    return jnp.where(pos, jnp.exp(-1.0 / jnp.where(pos, x, 1.0)), 0.0)
+
+
+def smooth_step(x, a, b):
+    """Eq. (27): f(x, a, b) = g(x-a) / (g(x-a) + g(b-x+a)); 0 for x <= a, 1 for x >= a+b."""
+    g1 = g(x - a)
+    g2 = g(b - x + a)
+    return safe_div(g1, g1 + g2)
+
+
+def cos_sin(a):
+    """(cos a, sin a) for the small rotation angles of one RK4 stage.
+
+    The headings are carried as unit (cos, sin) pairs advanced by rotation, so
+    the hot loop calls no sin/cos of the headings themselves (DESIGN 8). The
+    angles here are omega*dt-sized; a degree-12 Taylor polynomial of a/16
+    followed by four double-angle steps is exact to ~1e-15 relative for |a| < 8
+    and costs a few multiplies (sin/cos cost 10-30x an exp in XLA on CPU).
+    """
+    x = a * (1.0 / 16.0)
+    x2 = x * x
+    c = 1.0 + x2 * (-1.0 / 2 + x2 * (1.0 / 24 + x2 * (-1.0 / 720 + x2 * (1.0 / 40320 + x2 * (-1.0 / 3628800 + x2 * (1.0 / 479001600))))))
+    s = x * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880 + x2 * (-1.0 / 39916800))))))
+    for _ in range(4):
+        c, s = c * c - s * s, 2.0 * s * c
+    return c, s
+
+
+def rotate(c, s, ca, sa):
+    """Rotate the unit pair (c, s) = (cos th, sin th) by the angle with (ca, sa)."""
+    return c * ca - s * sa, s * ca + c * sa

@@ -1,0 +1,137 @@
+"""The FTIBVSC: error transform (32), G, H, xi (33), control (36), adaptive law (37),
+velocity observer (38); and the controller interface every law implements.
+
+A controller is a static, hashable object with
+  ``init(scenario) -> internal``   (a pytree: the controller's own state), and
+  ``control(obs, internal, scenario, config) -> (v_f, omega_f, internal', aux)``,
+where ``obs`` holds only what the robot senses (pixel, theta_lf, LiDAR readings;
+never the true state) and ``internal'`` is the internal state one control period
+later (explicit Euler over T_c, DESIGN 3). ``aux`` is a dict with the keys of
+``AUX_KEYS`` (what the record and the events read).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from ._math import safe_div, safe_log, sig
+from ._types import Array, pytree_dataclass
+from .boundary import mu, project_rate
+from .camera import pq
+from .config import SimConfig
+from .obstacles import Lidar, activate, no_obstacle
+from .params import Scenario
+
+AUX_KEYS = ("beta", "mu", "eta", "f", "sel", "h_hat", "vartheta_hat")
+
+
+@pytree_dataclass
+class Observation:
+    """What the follower senses at a control instant.
+
+    m, n: pixel of the feature (px); cos_lf, sin_lf: (cos, sin) of theta_lf = theta_l - theta_f
+    (homography in the paper); lidar: per-obstacle readings, or None when N = 0.
+    """
+    m: Array
+    n: Array
+    cos_lf: Array
+    sin_lf: Array
+    lidar: Lidar | None
+
+
+@pytree_dataclass
+class FTState:
+    """FTIBVSC internal state: beta [4] = (beta_mL, beta_mH, beta_nL, beta_nH) (px),
+    h_hat (m), vartheta_hat (1/s)."""
+    beta: Array
+    h_hat: Array
+    vartheta_hat: Array
+
+
+def error_transform(e, bL, bH):
+    """Eq. (32) and its partials: eta = ln((e - bL)/(bH - e)),
+    d eta/d e = 1/(e-bL) + 1/(bH-e), d eta/d bL = -1/(e-bL), d eta/d bH = -1/(bH-e)
+    (both boundary partials negative). Valid for bL < e < bH (else an event)."""
+    aL, aH = e - bL, bH - e
+    iL, iH = safe_div(1.0, aL), safe_div(1.0, aH)
+    return safe_log(aL) - safe_log(aH), iL + iH, -iL, -iH
+
+
+@dataclasses.dataclass(frozen=True)
+class FTIBVSC:
+    """The paper's fixed-time IBVS controller, eqs. (17)-(38), exactly as printed.
+
+    Ablation switches (all False = the paper's law): ``freeze_h`` keeps h_hat at its
+    initial value, ``no_observer`` keeps vartheta_hat = 0, ``no_obstacles`` drops the
+    obstacle terms of (18)-(21) (k1 = k2 = 0), ``linear`` replaces sig(eta)^{3/2} and
+    sig(eta)^{1/2} by eta (an asymptotic, not fixed-time, law).
+    """
+    freeze_h: bool = False
+    no_observer: bool = False
+    no_obstacles: bool = False
+    linear: bool = False
+    name: str = "ftibvsc"
+
+    def init(self, sc: Scenario) -> FTState:
+        r = sc.robots
+        return FTState(beta=sc.boundary.beta0, h_hat=r.h_hat0,
+                       vartheta_hat=jnp.zeros_like(r.vartheta_hat0) if self.no_observer else r.vartheta_hat0)
+
+    def control(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig):
+        cam, bd, gn = sc.camera_model, sc.boundary, sc.gains
+        beta = st.beta
+        if obs.lidar is None or self.no_obstacles:
+            act = no_obstacle(beta.dtype)
+        else:
+            act = activate(obs.lidar, sc.robots.r_f, bd, gn.kappa_p, cfg.selection)
+        mu_ = mu(beta, act, gn, bd)
+        bdot = project_rate(beta, mu_, bd)                      # (17)
+
+        e_m, e_n = obs.m - bd.m_d, obs.n - bd.n_d               # (11)
+        eta_m, dm, dmL, dmH = error_transform(e_m, beta[0], beta[1])
+        eta_n, dn, dnL, dnH = error_transform(e_n, beta[2], beta[3])
+        xi1 = dmL * bdot[0] + dmH * bdot[1]
+        xi2 = dnL * bdot[2] + dnH * bdot[3]
+
+        m, n, c, s = obs.m, obs.n, obs.cos_lf, obs.sin_lf
+        p, q = pq(m, n, cam)
+        G00 = dm * q * (cam.m0 - m)
+        G01 = dm * (cam.a_m + (m - cam.m0) * p)
+        G10 = dn * q * (cam.n0 - n)
+        G11 = dn * (n - cam.n0) * p
+        H0 = dm * (cam.a_m * s + (m - cam.m0) * c)
+        H1 = dn * (n - cam.n0) * c
+
+        eps = cfg.smooth_sig
+        if self.linear:
+            s32m = s12m = eta_m
+            s32n = s12n = eta_n
+        else:
+            s32m, s32n = sig(eta_m, 1.5, eps), sig(eta_n, 1.5, eps)
+            s12m, s12n = sig(eta_m, 0.5, eps), sig(eta_n, 0.5, eps)
+        vh = st.vartheta_hat
+        Gam0 = -gn.K1[0] * s32m - gn.K2[0] * s12m - q * vh * H0 - xi1
+        Gam1 = -gn.K1[1] * s32n - gn.K2[1] * s12n - q * vh * H1 - xi2
+
+        # u = G^{-1} Gamma; det G = 0 only at n = n0 (q = 0), which the events exclude.
+        inv_det = safe_div(1.0, G00 * G11 - G01 * G10)
+        u0 = (G11 * Gam0 - G01 * Gam1) * inv_det
+        u1 = (G00 * Gam1 - G10 * Gam0) * inv_det
+        v_f = st.h_hat * u0                                      # (36)
+        w_f = u1
+
+        # (37): eta^T G diag(1, 0) G^{-1} Gamma = u0 (eta_m G00 + eta_n G10).
+        hdot = -gn.gamma1 * u0 * (eta_m * G00 + eta_n * G10) - gn.sigma1 * st.h_hat ** 3
+        # (38) as printed, with its -vartheta_hat term.
+        vdot = gn.gamma2 * q * (eta_m * H0 + eta_n * H1) - vh - gn.sigma2 * vh ** 3
+        if self.freeze_h:
+            hdot = jnp.zeros_like(hdot)
+        if self.no_observer:
+            vdot = jnp.zeros_like(vdot)
+        T = cfg.control_period
+        new = FTState(beta=beta + T * bdot, h_hat=st.h_hat + T * hdot, vartheta_hat=vh + T * vdot)
+        aux = {"beta": beta, "mu": mu_, "eta": jnp.stack([eta_m, eta_n]),
+               "f": jnp.stack([act.f1, act.f2]), "sel": jnp.stack([act.idx1, act.idx2]),
+               "h_hat": st.h_hat, "vartheta_hat": vh}
+        return v_f, w_f, new, aux

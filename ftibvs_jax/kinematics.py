@@ -1,0 +1,74 @@
+"""Unicycle kinematics (1)-(3) and the RK4 step with held inputs (DESIGN 3).
+
+A pose is carried as (x, y, theta, cos theta, sin theta): the (cos, sin) pair is
+advanced by exact rotations so the hot loop needs no sin/cos of the heading;
+theta itself is advanced by the same RK4 increment (so it is unwrapped and
+exact for the record). RK4 on (1)-(3) is applied exactly: the heading stages
+are theta + dt/2 k1, theta + dt/2 k2, theta + dt k3.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._math import cos_sin, rotate
+from ._types import Array, pytree_dataclass
+from .params import Leader
+
+
+@pytree_dataclass
+class Pose:
+    """x, y (m), th (rad, unwrapped), c = cos th, s = sin th."""
+    x: Array
+    y: Array
+    th: Array
+    c: Array
+    s: Array
+
+
+def pose_from_array(p: Array) -> Pose:
+    """[3] (x, y, theta) -> Pose."""
+    return Pose(p[0], p[1], p[2], jnp.cos(p[2]), jnp.sin(p[2]))
+
+
+def pose_to_array(p: Pose) -> Array:
+    return jnp.stack([p.x, p.y, p.th])
+
+
+def leader_inputs(leader: Leader, t: Array):
+    """(v_l, omega_l) of the piecewise-constant schedule at time t (s).
+
+    Segment i holds for t[i] <= t < t[i+1]; the last holds forever.
+    """
+    i = jnp.clip(jnp.searchsorted(leader.t, t, side="right") - 1, 0, leader.t.shape[0] - 1)
+    return leader.v[i], leader.omega[i]
+
+
+def _rk4_increments(p: Pose, v1, v2, v4, w1, w2, w4, dt):
+    """RK4 step of (1)-(3) with inputs (v, omega) at the stages t, t+dt/2, t+dt.
+
+    Stage headings: th, th + dt/2 w1, th + dt/2 w2, th + dt w2 (k_theta = omega).
+    """
+    c2, s2 = rotate(p.c, p.s, *cos_sin(0.5 * dt * w1))
+    ca, sa = cos_sin(0.5 * dt * w2)
+    c3, s3 = rotate(p.c, p.s, ca, sa)
+    c4, s4 = rotate(c3, s3, ca, sa)
+    x = p.x + dt / 6.0 * (v1 * p.c + 2.0 * v2 * (c2 + c3) + v4 * c4)
+    y = p.y + dt / 6.0 * (v1 * p.s + 2.0 * v2 * (s2 + s3) + v4 * s4)
+    dth = dt / 6.0 * (w1 + 4.0 * w2 + w4)
+    c, s = rotate(p.c, p.s, *cos_sin(dth))
+    # Renormalise so the pair stays on the unit circle over 1e5 steps.
+    r = 1.5 - 0.5 * (c * c + s * s)  # one Newton step of 1/sqrt, |1 - |.|| ~ 1e-16
+    return Pose(x, y, p.th + dth, c * r, s * r)
+
+
+def rk4_held(p: Pose, v, w, dt) -> Pose:
+    """One RK4 step of (1)-(3) with (v, omega) held constant over dt."""
+    return _rk4_increments(p, v, v, v, w, w, w, dt)
+
+
+def rk4_leader(p: Pose, leader: Leader, t, dt) -> Pose:
+    """One RK4 step of the leader, its schedule evaluated at the stage times."""
+    v1, w1 = leader_inputs(leader, t)
+    v2, w2 = leader_inputs(leader, t + 0.5 * dt)
+    v4, w4 = leader_inputs(leader, t + dt)
+    return _rk4_increments(p, v1, v2, v4, w1, w2, w4, dt)

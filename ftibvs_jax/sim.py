@@ -1,0 +1,415 @@
+"""Closed-loop rollout: SimState, sensing, events, one control step, lax.scan.
+
+Discretisation (DESIGN 3): at each control instant t_k = k T_c the sensors are
+read from the true state, the controller computes (v_f, omega_f) and its
+internal rates, the inputs are held while both unicycles take S = T_c/dt RK4
+steps (leader schedule at the stage times), and the controller's internal state
+takes one Euler step of T_c. Events (DESIGN 4) freeze a scenario at the first
+one; a frozen or failing scenario feeds the controller its (valid) initial
+observation instead of its own, so no NaN/inf is ever computed, in values or in
+gradients, and the rest of a batch is untouched.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._math import rotate
+from ._types import Array, pytree_dataclass
+from .camera import body_frame, project
+from .config import SimConfig
+from .controller import FTIBVSC, Observation
+from .kinematics import Pose, pose_from_array, rk4_held, rk4_leader
+from .obstacles import Lidar, lidar
+from .params import Scenario
+
+# Status codes (DESIGN 4), in the order they are checked.
+OK, BEHIND, FOV, BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, OCCLUSION, NONFINITE = range(8)
+STATUS_NAMES = ("ok", "behind", "fov", "boundary", "collision_leader", "collision_obstacle",
+                "occlusion", "nonfinite")
+
+DEFAULT_CONTROLLER = FTIBVSC()
+
+
+@pytree_dataclass
+class SimState:
+    """The evolving state of one scenario.
+
+    leader, follower: Pose; ctrl: the controller's internal pytree (FTState for
+    the FTIBVSC); k: control-instant index (int32); status: int32 code;
+    event_time: time of the first event (s; nan while ok); u_prev: [2] last applied
+    (v_f, omega_f); queue: [delay, 2] computed but not yet applied controls;
+    key: PRNG key data (uint32[2]) for sensor noise.
+    """
+    leader: Pose
+    follower: Pose
+    ctrl: Any
+    k: Array
+    status: Array
+    event_time: Array
+    u_prev: Array
+    queue: Array
+    key: Array
+
+
+@pytree_dataclass
+class Running:
+    """Metrics accumulated in the scan carry over the instants while ok (metrics-only
+    mode and full mode give the same values). Margins in m or px; integrals over t.
+
+    min_leader: min of d_lf - r_l - r_f (m); min_obstacle: min_j r_jf - r_f (m);
+    min_occlusion: min of d_j over obstacles with 0 < lam_j < 1 (m);
+    min_boundary: min over s of min(e_s - beta_sL, beta_sH - e_s) (px);
+    min_fov: min distance of (m, n) to the box (10) (px);
+    ise, iae, itae: [2] integrals of e^2, |e|, t|e|; effort: int (v^2 + w^2);
+    rate: int |du/dt|^2; peak_v, peak_w: max |v_f|, |omega_f|;
+    settle: [2] last time |e_s| exceeded beta_s_inf; final_error: [2] e at the last ok instant;
+    penalty: [4] int exp(-margin/scale) for boundary, FOV, leader, obstacles (smooth costs);
+    n_ok: number of ok instants.
+    """
+    min_leader: Array
+    min_obstacle: Array
+    min_occlusion: Array
+    min_boundary: Array
+    min_fov: Array
+    ise: Array
+    iae: Array
+    itae: Array
+    effort: Array
+    rate: Array
+    peak_v: Array
+    peak_w: Array
+    settle: Array
+    final_error: Array
+    penalty: Array
+    n_ok: Array
+
+
+# Scales of the smooth penalties (boundary px, FOV px, leader m, obstacles m).
+PENALTY_SCALES = (5.0, 10.0, 0.1, 0.1)
+
+
+class Truth(NamedTuple):
+    x_pf: Array
+    m: Array
+    n: Array
+    d_lf: Array
+    lidar: Lidar | None
+
+
+def _sense(st: SimState, sc: Scenario, cfg: SimConfig, key):
+    """Read the sensors from the true state: (Observation for the controller, Truth)."""
+    L, F = st.leader, st.follower
+    x_pf, y_pf = body_frame(L.x, L.y, F.x, F.y, F.c, F.s)
+    m, n = project(x_pf, y_pf, sc.robots.h, sc.camera)
+    d_lf = jnp.sqrt((L.x - F.x) ** 2 + (L.y - F.y) ** 2)
+    cos_lf = L.c * F.c + L.s * F.s
+    sin_lf = L.s * F.c - L.c * F.s
+    li = None
+    if sc.n_obstacles > 0:
+        li = lidar(L.x, L.y, F.x, F.y, L.c, L.s, sc.obstacles, cfg.line0 == "segment")
+    truth = Truth(x_pf, m, n, d_lf, li)
+    om, on, oli = m, n, li
+    if cfg.noise:
+        k1, k2, k3 = jax.random.split(key, 3)
+        nz = sc.noise
+        pix = jax.random.normal(k1, (2,), m.dtype) * nz.pixel
+        om, on = m + pix[0], n + pix[1]
+        dth = jax.random.normal(k2, (), m.dtype) * nz.theta_lf
+        cos_lf, sin_lf = rotate(cos_lf, sin_lf, jnp.cos(dth), jnp.sin(dth))
+        if li is not None:
+            r = jax.random.normal(k3, (2,) + li.d.shape, m.dtype) * nz.lidar
+            oli = li.replace(d=li.d + r[0], r_jf=li.r_jf + r[1])
+    return Observation(om, on, cos_lf, sin_lf, oli), truth
+
+
+def _margins(tr: Truth, beta, sc: Scenario):
+    """Signed margins (positive = safe) of every event at one instant."""
+    bd, rb = sc.boundary, sc.robots
+    e_m, e_n = tr.m - bd.m_d, tr.n - bd.n_d
+    big = jnp.asarray(jnp.inf, tr.m.dtype)
+    if beta is not None:
+        mb = jnp.minimum(jnp.minimum(e_m - beta[0], beta[1] - e_m),
+                         jnp.minimum(e_n - beta[2], beta[3] - e_n))
+    else:
+        mb = big
+    mf = jnp.minimum(jnp.minimum(tr.m - bd.m_min, bd.m_max - tr.m),
+                     jnp.minimum(tr.n - bd.n_min, bd.n_max - tr.n))
+    ml = tr.d_lf - rb.r_l - rb.r_f
+    if tr.lidar is not None:
+        mo = jnp.min(tr.lidar.r_jf) - rb.r_f
+        between = (tr.lidar.lam > 0) & (tr.lidar.lam < 1)
+        mocc = jnp.min(jnp.where(between, tr.lidar.d, jnp.inf))
+    else:
+        mo = mocc = big
+    return mb, mf, ml, mo, mocc
+
+
+def _event(tr: Truth, margins):
+    """First event code at this instant (0 = none), checked in DESIGN 4's order."""
+    mb, mf, ml, mo, mocc = margins
+    conds = [tr.x_pf <= 0, mf < 0, ~(mb > 0), ml < 0, mo < 0, mocc <= 0]
+    code = jnp.asarray(0, jnp.int32)
+    for c, val in reversed(list(zip(conds, range(1, 7)))):
+        code = jnp.where(c, val, code)
+    return code
+
+
+def _beta_of(internal):
+    return getattr(internal, "beta", None)
+
+
+def _where(c, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None) -> SimState:
+    """The state at t = 0 (jit/vmap-able; validation is ``validate_scenario``)."""
+    dt = sc.robots.h.dtype
+    if key is None:
+        key = jnp.zeros((2,), jnp.uint32)
+    elif jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return SimState(
+        leader=pose_from_array(sc.robots.leader0), follower=pose_from_array(sc.robots.follower0),
+        ctrl=controller.init(sc), k=jnp.asarray(0, jnp.int32), status=jnp.asarray(OK, jnp.int32),
+        event_time=jnp.asarray(jnp.nan, dt), u_prev=jnp.zeros((2,), dt),
+        queue=jnp.zeros((cfg.delay, 2), dt), key=jnp.asarray(key, jnp.uint32))
+
+
+def init_running(dtype) -> Running:
+    inf = jnp.asarray(jnp.inf, dtype)
+    z, z2 = jnp.zeros((), dtype), jnp.zeros((2,), dtype)
+    return Running(min_leader=inf, min_obstacle=inf, min_occlusion=inf, min_boundary=inf,
+                   min_fov=inf, ise=z2, iae=z2, itae=z2, effort=z, rate=z, peak_v=z, peak_w=z,
+                   settle=z2, final_error=z2, penalty=jnp.zeros((4,), dtype),
+                   n_ok=jnp.asarray(0, jnp.int32))
+
+
+def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, ref):
+    """One control instant k -> k+1. ``ref`` = (obs0, internal0), the valid observation
+    and internal state at t = 0 fed to the controller in place of a failed one's.
+
+    Returns (state, running, record) with the record of instant k.
+    """
+    T = cfg.control_period
+    t_k = st.k.astype(sc.robots.h.dtype) * T
+    if cfg.noise:
+        key, sub = jax.random.split(jax.random.wrap_key_data(st.key))
+        new_key = jax.random.key_data(key)
+    else:
+        sub, new_key = None, st.key
+    obs, tr = _sense(st, sc, cfg, sub)
+    margins = _margins(tr, _beta_of(st.ctrl), sc)
+    active = st.k < cfg.n_control
+    alive = (st.status == OK) & active
+    ev = _event(tr, margins)
+    bad = ~alive | (ev != 0)
+    obs_c = _where(bad, ref[0], obs)
+    int_c = _where(bad, ref[1], st.ctrl)
+    v, w, new_int, aux = controller.control(obs_c, int_c, sc, cfg)
+    u = jnp.stack([v, w])
+    ev = jnp.where(ev != 0, ev, jnp.where(_all_finite((u, new_int)), 0, NONFINITE))
+    fail = alive & (ev != 0)
+    go = alive & (ev == 0)
+
+    rb = sc.robots
+    u = jnp.stack([jnp.clip(u[0], -rb.v_max, rb.v_max), jnp.clip(u[1], -rb.omega_max, rb.omega_max)])
+    u = jnp.where(go, u, 0.0)
+    if cfg.delay > 0:
+        u_app, queue = st.queue[0], jnp.concatenate([st.queue[1:], u[None]], axis=0)
+    else:
+        u_app, queue = u, st.queue
+
+    S, dt = cfg.substeps, cfg.dt
+    i0 = st.k * S
+
+    def sub(j, poses):
+        Lp, Fp = poses
+        tau = (i0 + j).astype(t_k.dtype) * dt
+        return rk4_leader(Lp, sc.leader, tau, dt), rk4_held(Fp, u_app[0], u_app[1], dt)
+
+    if S == 1:
+        newL, newF = sub(0, (st.leader, st.follower))
+    else:
+        newL, newF = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower))
+
+    status = jnp.where(fail, ev, st.status)
+    new = SimState(
+        leader=_where(go, newL, st.leader), follower=_where(go, newF, st.follower),
+        ctrl=_where(go, new_int, st.ctrl), k=st.k + 1, status=status,
+        event_time=jnp.where(fail, t_k, st.event_time),
+        u_prev=jnp.where(go, u_app, st.u_prev), queue=jnp.where(go, queue, st.queue),
+        key=new_key)
+
+    # Running metrics over ok instants (the record of an event instant is excluded).
+    bd = sc.boundary
+    e = jnp.stack([tr.m - bd.m_d, tr.n - bd.n_d])
+    mb, mf, ml, mo, mocc = margins
+    g = go.astype(t_k.dtype)
+    mn = lambda a, b: jnp.where(go, jnp.minimum(a, b), a)
+    ae = jnp.abs(jnp.where(go, e, 0.0))
+    band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
+    du = (u_app - st.u_prev) / T
+    pen = jnp.stack([jnp.exp(-jnp.where(go, jnp.minimum(m_, 50.0 * s_), 50.0 * s_) / s_)
+                     for m_, s_ in zip(margins[:4], PENALTY_SCALES)])
+    run = Running(
+        min_leader=mn(run.min_leader, ml), min_obstacle=mn(run.min_obstacle, mo),
+        min_occlusion=mn(run.min_occlusion, mocc), min_boundary=mn(run.min_boundary, mb),
+        min_fov=mn(run.min_fov, mf), ise=run.ise + T * ae * ae, iae=run.iae + T * ae,
+        itae=run.itae + T * t_k * ae, effort=run.effort + T * g * jnp.sum(u_app * u_app),
+        rate=run.rate + T * g * jnp.sum(du * du),
+        peak_v=jnp.maximum(run.peak_v, g * jnp.abs(u_app[0])),
+        peak_w=jnp.maximum(run.peak_w, g * jnp.abs(u_app[1])),
+        settle=jnp.where(go & (ae > band), t_k + T, run.settle),
+        final_error=jnp.where(go, e, run.final_error), penalty=run.penalty + T * g * pen,
+        n_ok=run.n_ok + go.astype(jnp.int32))
+
+    rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
+           "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
+           "pixel": jnp.stack([tr.m, tr.n]), "error": e, "control": u_app, "status": status,
+           **{k_: aux[k_] for k_ in ("beta", "h_hat", "vartheta_hat", "f", "sel")}}
+    return new, run, rec
+
+
+def _cast(sc: Scenario, dtype) -> Scenario:
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc)
+
+
+def _check_dtype(cfg: SimConfig):
+    if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError('sim.dtype = "float64" needs 64-bit JAX: call '
+                         'jax.config.update("jax_enable_x64", True) first, or use dtype="float32"')
+
+
+def block_size(cfg: SimConfig) -> int:
+    """Instants per scan block: record_every, or 100 in metrics-only mode."""
+    return cfg.record_every if cfg.record_every > 0 else min(100, cfg.n_control)
+
+
+def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None):
+    """Simulate ONE scenario (vmap outside for a batch).
+
+    Returns (final SimState, Running metrics, record) where the record is a dict of
+    arrays with a leading time axis of ceil(K / record_every) instants (None when
+    record_every = 0): t [R], leader [R,3], follower [R,3] (x, y, theta), pixel [R,2]
+    (m, n), error [R,2], beta [R,4], control [R,2] (v_f, omega_f applied from t_k),
+    h_hat [R], vartheta_hat [R], f [R,2] (f1, f2), sel [R,2] (selected obstacles, -1
+    none), status [R] (after the check at t_k).
+    """
+    _check_dtype(cfg)
+    dtype = jnp.dtype(cfg.dtype)
+    sc = _cast(sc, dtype)
+    st0 = init_state(sc, cfg, controller, key)
+    obs0, _ = _sense(st0, sc, cfg.replace(noise=False), None)
+    ref = (obs0, st0.ctrl)
+    B = block_size(cfg)
+    n_blocks = math.ceil(cfg.n_control / B)
+
+    def block(carry, _):
+        st, run = carry
+        st, run, rec = step(st, run, sc, cfg, controller, ref)
+        if B > 1:
+            def inner(c, _):
+                s2, r2, _rec = step(*c, sc, cfg, controller, ref)
+                return (s2, r2), None
+            (st, run), _ = jax.lax.scan(inner, (st, run), None, length=B - 1)
+        return (st, run), (rec if cfg.record_every > 0 else None)
+
+    if cfg.checkpoint:
+        block = jax.checkpoint(block)
+    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), None, length=n_blocks)
+    return st, run, recs
+
+
+def validate_scenario(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER) -> None:
+    """Eager checks of one scenario (leaves without a batch axis); raises ValueError
+    naming the field and its allowed range. Runs in NumPy/eager JAX, before any
+    compilation of the rollout."""
+    f = lambda x: np.asarray(x, np.float64)
+    rb, bd, gn, cam, ld = sc.robots, sc.boundary, sc.gains, sc.camera, sc.leader
+    for table, obj in (("camera", sc.camera), ("camera_model", sc.camera_model), ("robots", rb),
+                       ("leader", ld), ("obstacles", sc.obstacles), ("boundary", bd),
+                       ("gains", gn), ("noise", sc.noise)):
+        for k_, v in vars(obj).items():
+            a = f(v)
+            if np.isnan(a).any() or (np.isinf(a).any() and k_ not in ("v_max", "omega_max")):
+                raise ValueError(f"{table}.{k_} must be finite, got {a.tolist()}")
+    pos = [("camera", "a_m", cam.a_m), ("camera", "a_n", cam.a_n),
+           ("camera_model", "a_m", sc.camera_model.a_m), ("camera_model", "a_n", sc.camera_model.a_n),
+           ("robots", "r_l", rb.r_l), ("robots", "r_f", rb.r_f), ("robots", "h", rb.h),
+           ("robots", "h_hat0", rb.h_hat0), ("robots", "v_max", rb.v_max), ("robots", "omega_max", rb.omega_max),
+           ("boundary", "beta_inf_m", bd.beta_inf_m), ("boundary", "beta_inf_n", bd.beta_inf_n),
+           ("boundary", "epsilon", bd.epsilon)]
+    pos += [("boundary", k_, getattr(bd, k_)) for k_ in ("delta11", "delta12", "delta21", "delta22", "delta_d")]
+    pos += [("gains", k_, getattr(gn, k_)) for k_ in vars(gn)]
+    pos += [("obstacles", "radii", sc.obstacles.radii)]
+    for table, k_, v in pos:
+        if not np.all(f(v) > 0):
+            raise ValueError(f"{table}.{k_} must be > 0 (allowed range (0, inf)), got {f(v).tolist()}")
+    for k_ in ("pixel", "theta_lf", "lidar"):
+        if not np.all(f(getattr(sc.noise, k_)) >= 0):
+            raise ValueError(f"noise.{k_} must be >= 0, got {f(getattr(sc.noise, k_)).tolist()}")
+    t = f(ld.t)
+    if t[0] != 0 or np.any(np.diff(t) <= 0):
+        raise ValueError(f"leader.t must start at 0 and increase strictly, got {t.tolist()}")
+    if not f(bd.m_min) < f(bd.m_d) < f(bd.m_max):
+        raise ValueError(f"boundary.m_d must lie in (m_min, m_max) = ({f(bd.m_min)}, {f(bd.m_max)}), got {f(bd.m_d)}")
+    if not f(bd.n_min) < f(bd.n_d) < f(bd.n_max):
+        raise ValueError(f"boundary.n_d must lie in (n_min, n_max) = ({f(bd.n_min)}, {f(bd.n_max)}), got {f(bd.n_d)}")
+    from .boundary import bounds31
+    lower, upper = (f(x) for x in bounds31(jax.tree_util.tree_map(f, bd)))
+    names = ("beta_mL", "beta_mH", "beta_nL", "beta_nH")
+    b0, eps = f(bd.beta0), f(bd.epsilon)
+    for i, nm in enumerate(names):
+        # Closed interval: at its ends p(beta) = 1 and (17) stops outward motion.
+        if not (-lower[i] - eps <= b0[i] <= upper[i] + eps):
+            raise ValueError(f"boundary.beta0[{i}] ({nm}) must lie in the admissible interval of (31) "
+                             f"[-lower - eps, upper + eps] = [{-lower[i] - eps:.6g}, {upper[i] + eps:.6g}], got {b0[i]:.6g}")
+    for s_, (iL, iH) in (("m", (0, 1)), ("n", (2, 3))):
+        if not (b0[iL] < 0 < b0[iH]):
+            raise ValueError(f"boundary.beta0 interval for e_{s_} (beta_{s_}L, beta_{s_}H) = "
+                             f"({b0[iL]}, {b0[iH]}) must be non-empty and contain 0 (beta_{s_}L < 0 < beta_{s_}H)")
+    # Assumption 3 at t = 0, with the library's own geometry (eager).
+    sc64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32 if cfg.dtype == "float32" else None), sc)
+    st0 = init_state(sc64, cfg, controller)
+    _, tr = _sense(st0, sc64, cfg.replace(noise=False), None)
+    if not float(tr.x_pf) > 0:
+        raise ValueError(f"initial poses put the feature behind the camera (x_pf = {float(tr.x_pf):.6g} m, must be > 0)")
+    m, n = float(tr.m), float(tr.n)
+    if not (f(bd.m_min) <= m <= f(bd.m_max) and f(bd.n_min) <= n <= f(bd.n_max)):
+        raise ValueError(f"Assumption 3: initial pixel (m, n) = ({m:.6g}, {n:.6g}) must lie in the FOV box (10) "
+                         f"[{f(bd.m_min)}, {f(bd.m_max)}] x [{f(bd.n_min)}, {f(bd.n_max)}]")
+    e = (m - f(bd.m_d), n - f(bd.n_d))
+    if not (b0[0] < e[0] < b0[1] and b0[2] < e[1] < b0[3]):
+        raise ValueError(f"initial error (e_m, e_n) = ({e[0]:.6g}, {e[1]:.6g}) must lie inside the initial "
+                         f"boundaries (14): ({b0[0]}, {b0[1]}) x ({b0[2]}, {b0[3]})")
+    if not float(tr.d_lf) >= f(rb.r_l) + f(rb.r_f):
+        raise ValueError(f"Assumption 3: robots collide at t = 0 (d_lf = {float(tr.d_lf):.6g} m, must be >= r_l + r_f "
+                         f"= {f(rb.r_l) + f(rb.r_f):.6g} m)")
+    if tr.lidar is not None:
+        r_jf, d, lam = f(tr.lidar.r_jf), f(tr.lidar.d), f(tr.lidar.lam)
+        for j in range(len(r_jf)):
+            if not r_jf[j] > f(rb.r_f):
+                raise ValueError(f"Assumption 3: follower inside obstacle {j} at t = 0 (r_jf = {r_jf[j]:.6g} m, must be > "
+                                 f"r_f = {f(rb.r_f)} m); move obstacles.centers[{j}]")
+            if 0 < lam[j] < 1 and not d[j] > 0:
+                raise ValueError(f"Assumption 3: obstacle {j} occludes the leader at t = 0 (d_j = {d[j]:.6g} m, must be > 0); "
+                                 f"move obstacles.centers[{j}]")
+        # the leader itself must not start inside an obstacle
+        cx = f(sc.obstacles.centers)
+        dl = np.hypot(cx[:, 0] - f(rb.leader0)[0], cx[:, 1] - f(rb.leader0)[1]) - f(sc.obstacles.radii)
+        for j in range(len(dl)):
+            if not dl[j] > f(rb.r_l):
+                raise ValueError(f"Assumption 3: leader inside obstacle {j} at t = 0 (clearance {dl[j]:.6g} m, must be "
+                                 f"> r_l = {f(rb.r_l)} m); move obstacles.centers[{j}]")

@@ -56,37 +56,40 @@ class SimState:
     key: Array
 
 
+MIN_KEYS = ("leader", "obstacle", "occlusion", "boundary", "fov")
+INT_KEYS = ("ise_m", "ise_n", "iae_m", "iae_n", "itae_m", "itae_n", "effort", "rate",
+            "pen_boundary", "pen_fov", "pen_leader", "pen_obstacle")
+
+
 @pytree_dataclass
 class Running:
     """Metrics accumulated in the scan carry over the instants while ok (metrics-only
-    mode and full mode give the same values). Margins in m or px; integrals over t.
+    and full mode give the same values). Grouped in a few vectors so each update is
+    one fused op (per-field updates halved the throughput); read them by name with
+    ``Running.get``/``metrics.summary``.
 
-    min_leader: min of d_lf - r_l - r_f (m); min_obstacle: min_j r_jf - r_f (m);
-    min_occlusion: min of d_j over obstacles with 0 < lam_j < 1 (m);
-    min_boundary: min over s of min(e_s - beta_sL, beta_sH - e_s) (px);
-    min_fov: min distance of (m, n) to the box (10) (px);
-    ise, iae, itae: [2] integrals of e^2, |e|, t|e|; effort: int (v^2 + w^2);
-    rate: int |du/dt|^2; peak_v, peak_w: max |v_f|, |omega_f|;
-    settle: [2] last time |e_s| exceeded beta_s_inf; final_error: [2] e at the last ok instant;
-    penalty: [4] int exp(-margin/scale) for boundary, FOV, leader, obstacles (smooth costs);
-    n_ok: number of ok instants.
+    mins [5] (MIN_KEYS): minima of the margins d_lf - r_l - r_f (m), min_j r_jf - r_f (m),
+      d_j over obstacles with 0 < lam_j < 1 (m), the boundary margin
+      min_s min(e_s - beta_sL, beta_sH - e_s) (px), the distance to the box (10) (px);
+    ints [12] (INT_KEYS): integrals over t of e_m^2, e_n^2, |e_m|, |e_n|, t|e_m|, t|e_n|,
+      v_f^2 + omega_f^2, |du/dt|^2, and the smooth penalties exp(-margin/scale) of the
+      boundary, FOV, leader and obstacle margins (PENALTY_SCALES);
+    peaks [2]: max |v_f|, |omega_f|; settle [2]: last time |e_s| exceeded beta_s_inf (s);
+    final_error [2]: e at the last ok instant (px); n_ok: number of ok instants.
     """
-    min_leader: Array
-    min_obstacle: Array
-    min_occlusion: Array
-    min_boundary: Array
-    min_fov: Array
-    ise: Array
-    iae: Array
-    itae: Array
-    effort: Array
-    rate: Array
-    peak_v: Array
-    peak_w: Array
+    mins: Array
+    ints: Array
+    peaks: Array
     settle: Array
     final_error: Array
-    penalty: Array
     n_ok: Array
+
+    def get(self, name: str):
+        if name in MIN_KEYS:
+            return self.mins[..., MIN_KEYS.index(name)]
+        if name in INT_KEYS:
+            return self.ints[..., INT_KEYS.index(name)]
+        raise KeyError(f"unknown metric {name!r}; have {MIN_KEYS + INT_KEYS}")
 
 
 # Scales of the smooth penalties (boundary px, FOV px, leader m, obstacles m).
@@ -168,9 +171,11 @@ def _where(c, a, b):
 
 
 def _all_finite(tree):
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(x.dtype, jnp.inexact)]
-    return jnp.all(jnp.stack(leaves))
+    # One elementwise test of the sum: it is non-finite iff some term is (inf - inf
+    # is nan). Per-leaf isfinite + all() reductions cost ~5x the whole step on CPU.
+    total = sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree)
+                if jnp.issubdtype(x.dtype, jnp.inexact))
+    return jnp.isfinite(total)
 
 
 def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None) -> SimState:
@@ -188,12 +193,10 @@ def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=
 
 
 def init_running(dtype) -> Running:
-    inf = jnp.asarray(jnp.inf, dtype)
-    z, z2 = jnp.zeros((), dtype), jnp.zeros((2,), dtype)
-    return Running(min_leader=inf, min_obstacle=inf, min_occlusion=inf, min_boundary=inf,
-                   min_fov=inf, ise=z2, iae=z2, itae=z2, effort=z, rate=z, peak_v=z, peak_w=z,
-                   settle=z2, final_error=z2, penalty=jnp.zeros((4,), dtype),
-                   n_ok=jnp.asarray(0, jnp.int32))
+    z2 = jnp.zeros((2,), dtype)
+    return Running(mins=jnp.full((len(MIN_KEYS),), jnp.inf, dtype),
+                   ints=jnp.zeros((len(INT_KEYS),), dtype), peaks=z2, settle=z2,
+                   final_error=z2, n_ok=jnp.asarray(0, jnp.int32))
 
 
 def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, ref):
@@ -255,25 +258,19 @@ def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, r
     # Running metrics over ok instants (the record of an event instant is excluded).
     bd = sc.boundary
     e = jnp.stack([tr.m - bd.m_d, tr.n - bd.n_d])
-    mb, mf, ml, mo, mocc = margins
     g = go.astype(t_k.dtype)
-    mn = lambda a, b: jnp.where(go, jnp.minimum(a, b), a)
-    ae = jnp.abs(jnp.where(go, e, 0.0))
-    band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
+    marg = jnp.stack(margins)
+    ae = jnp.abs(e) * g
     du = (u_app - st.u_prev) / T
-    pen = jnp.stack([jnp.exp(-jnp.where(go, jnp.minimum(m_, 50.0 * s_), 50.0 * s_) / s_)
-                     for m_, s_ in zip(margins[:4], PENALTY_SCALES)])
+    scales = jnp.asarray(PENALTY_SCALES, t_k.dtype)
+    pen = jnp.exp(-jnp.minimum(marg[:4], 50.0 * scales) / scales) * g
+    incr = jnp.concatenate([ae * ae, ae, t_k * ae, g * jnp.stack([jnp.sum(u_app * u_app), jnp.sum(du * du)]), pen])
+    band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
     run = Running(
-        min_leader=mn(run.min_leader, ml), min_obstacle=mn(run.min_obstacle, mo),
-        min_occlusion=mn(run.min_occlusion, mocc), min_boundary=mn(run.min_boundary, mb),
-        min_fov=mn(run.min_fov, mf), ise=run.ise + T * ae * ae, iae=run.iae + T * ae,
-        itae=run.itae + T * t_k * ae, effort=run.effort + T * g * jnp.sum(u_app * u_app),
-        rate=run.rate + T * g * jnp.sum(du * du),
-        peak_v=jnp.maximum(run.peak_v, g * jnp.abs(u_app[0])),
-        peak_w=jnp.maximum(run.peak_w, g * jnp.abs(u_app[1])),
+        mins=jnp.where(go, jnp.minimum(run.mins, marg), run.mins), ints=run.ints + T * incr,
+        peaks=jnp.maximum(run.peaks, g * jnp.abs(u_app)),
         settle=jnp.where(go & (ae > band), t_k + T, run.settle),
-        final_error=jnp.where(go, e, run.final_error), penalty=run.penalty + T * g * pen,
-        n_ok=run.n_ok + go.astype(jnp.int32))
+        final_error=jnp.where(go, e, run.final_error), n_ok=run.n_ok + go.astype(jnp.int32))
 
     rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
            "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),

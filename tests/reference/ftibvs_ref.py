@@ -647,6 +647,10 @@ class BatchStepper:
         self.segment = np.array([s["sim"]["line0"] == "segment" for s in scs])
         self.centers = np.array([s["obstacles"]["centers"] for s in scs], dtype=np.float64).reshape(B, self.N, 2)
         self.radii = np.array([s["obstacles"]["radii"] for s in scs], dtype=np.float64).reshape(B, self.N)
+        self.cx = np.ascontiguousarray(self.centers[..., 0])
+        self.cy = np.ascontiguousarray(self.centers[..., 1])
+        self.all_window, self.all_strict = bool(self.window.all()), bool((~self.window).all())
+        self.all_segment, self.all_line = bool(self.segment.all()), bool((~self.segment).all())
 
         M = max(len(s["leader"]["t"]) for s in scs)
         self.sched_t = np.full((B, M), np.inf)
@@ -688,53 +692,67 @@ class BatchStepper:
 
     def _obstacles(self, L, F):
         B, N = self.B, self.N
-        P_l = L[:, None, :2]                 # [B,1,2]
-        P_f = F[:, None, :2]
-        u = P_f - P_l                        # [B,1,2]
-        w = self.centers - P_l               # [B,N,2]
-        L2 = np.sum(u * u, axis=-1)          # [B,1]
-        lam = np.sum(w * u, axis=-1) / L2    # [B,N]
-        dist_line = np.abs(u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]) / np.sqrt(L2)
-        foot = P_l + np.clip(lam, 0.0, 1.0)[..., None] * u
-        dist_seg = np.linalg.norm(self.centers - foot, axis=-1)
-        dist = np.where(self.segment[:, None], dist_seg, dist_line)
-        d = dist - self.radii
-        r_jf = np.linalg.norm(P_f - self.centers, axis=-1) - self.radii
+        cx, cy, rO = self.cx, self.cy, self.radii           # [B,N]
+        xl, yl = L[:, 0:1], L[:, 1:2]                       # [B,1]
+        xf, yf = F[:, 0:1], F[:, 1:2]
+        ux, uy = xf - xl, yf - yl                           # Line 0 direction P_f - P_l
+        wx, wy = cx - xl, cy - yl
+        L2 = ux * ux + uy * uy
+        lam = (wx * ux + wy * uy) / L2                      # [B,N]
+        if self.all_line:
+            dist = np.abs(ux * wy - uy * wx) / np.sqrt(L2)
+        else:
+            lam_c = np.clip(lam, 0.0, 1.0)
+            dist_seg = np.hypot(cx - (xl + lam_c * ux), cy - (yl + lam_c * uy))
+            if self.all_segment:
+                dist = dist_seg
+            else:
+                dist_line = np.abs(ux * wy - uy * wx) / np.sqrt(L2)
+                dist = np.where(self.segment[:, None], dist_seg, dist_line)
+        d = dist - rO
+        r_jf = np.hypot(xf - cx, yf - cy) - rO
         r = r_jf - self.r_f[:, None]
-        a_vec = P_l - P_f
-        b_vec = self.centers - P_f
-        left = (a_vec[..., 0] * b_vec[..., 1] - a_vec[..., 1] * b_vec[..., 0]) > 0.0
+        # left iff cross(P_l - P_f, c - P_f) > 0
+        left = ((-ux) * (cy - yf) - (-uy) * (cx - xf)) > 0.0
 
-        win = self.window[:, None]
-        in1 = np.where(win, (lam > -self.delta11[:, None]) & (lam < 1.0 + self.delta12[:, None]),
-                       (lam > 0.0) & (lam < 1.0))
-        in2 = np.where(win, (lam > -self.delta21[:, None]) & (lam < 1.0 + self.delta22[:, None]),
-                       (lam > 0.0) & (lam < 1.0))
+        strict = (lam > 0.0) & (lam < 1.0)
+        if self.all_strict:
+            in1 = in2 = strict
+        else:
+            in1 = (lam > -self.delta11[:, None]) & (lam < 1.0 + self.delta12[:, None])
+            in2 = (lam > -self.delta21[:, None]) & (lam < 1.0 + self.delta22[:, None])
+            if not self.all_window:
+                win = self.window[:, None]
+                in1 = np.where(win, in1, strict)
+                in2 = np.where(win, in2, strict)
         cand1 = left & in1
         cand2 = (~left) & in2
 
-        th_l = L[:, 2]
-        C_f = -np.sin(th_l) * F[:, 0] + np.cos(th_l) * F[:, 1]
-        C_c = -np.sin(th_l)[:, None] * self.centers[..., 0] + np.cos(th_l)[:, None] * self.centers[..., 1]
-        rho1_all = (C_f[:, None] + self.r_f[:, None]) - (C_c - self.radii)
-        rho2_all = (C_c + self.radii) - (C_f[:, None] - self.r_f[:, None])
-
         res = {"lam": lam, "d": d, "r_jf": r_jf, "r": r, "left": left}
-        rows = np.arange(B)
         if N == 0:
             zeros = np.zeros(B)
             f1 = f2 = T1 = T2 = zeros
+            res["idx1"] = res["idx2"] = np.full(B, -1)
         else:
+            rows = np.arange(B)
+            th_l = L[:, 2]
+            sl, cl = np.sin(th_l), np.cos(th_l)
+            C_f = -sl * F[:, 0] + cl * F[:, 1]              # lateral coordinate C(P_f)
             out = []
-            for cand, rho_all, da, db in ((cand1, rho1_all, self.delta11, self.delta12),
-                                         (cand2, rho2_all, self.delta21, self.delta22)):
+            for side, cand, da, db in ((1, cand1, self.delta11, self.delta12),
+                                       (2, cand2, self.delta21, self.delta22)):
                 has = cand.any(axis=1)
                 idx = np.argmin(np.where(cand, d, np.inf), axis=1)
                 lam_s = lam[rows, idx]
+                C_c = -sl * cx[rows, idx] + cl * cy[rows, idx]
+                rO_s = rO[rows, idx]
+                if side == 1:
+                    rho = (C_f + self.r_f) - (C_c - rO_s)
+                else:
+                    rho = (C_c + rO_s) - (C_f - self.r_f)
                 f_s = np.where(has, _f_vec(lam_s, -da, da) - _f_vec(lam_s, 1.0, db), 0.0)
                 active = f_s != 0.0
-                T = np.where(active, f_s * np.exp(self.kappa_p * rho_all[rows, idx])
-                             / (d[rows, idx] * r[rows, idx]), 0.0)
+                T = np.where(active, f_s * np.exp(self.kappa_p * rho) / (d[rows, idx] * r[rows, idx]), 0.0)
                 out.append((f_s, T, np.where(has, idx, -1)))
             (f1, T1, res["idx1"]), (f2, T2, res["idx2"]) = out
         f12 = _f_vec(f1 - f2, 0.0, self.delta_d) + _f_vec(f2 - f1, 0.0, self.delta_d)

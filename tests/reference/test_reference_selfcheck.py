@@ -9,19 +9,28 @@ import pytest
 from . import ftibvs_ref as R
 
 
+def _load_with_sim(name, dt, control_period):
+    """Load a shipped scenario and pin its step sizes, so these checks do not depend on the
+    [sim] defaults in the TOML files (Sec. IV: T_c = dt; Sec. V: 20 Hz control)."""
+    sc = R.load(name)
+    sc["sim"]["dt"] = dt
+    sc["sim"]["control_period"] = control_period
+    return sc
+
+
 @pytest.fixture(scope="module")
 def case1():
-    return R.load("case1")
+    return _load_with_sim("case1", 1e-3, 1e-3)
 
 
 @pytest.fixture(scope="module")
 def case2():
-    return R.load("case2")
+    return _load_with_sim("case2", 1e-3, 1e-3)
 
 
 @pytest.fixture(scope="module")
 def experiment():
-    return R.load("experiment")
+    return _load_with_sim("experiment", 5e-3, 5e-2)
 
 
 # --- (31) -------------------------------------------------------------------------------------

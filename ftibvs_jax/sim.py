@@ -259,11 +259,13 @@ def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, r
     bd = sc.boundary
     e = jnp.stack([tr.m - bd.m_d, tr.n - bd.n_d])
     g = go.astype(t_k.dtype)
-    marg = jnp.stack(margins)
+    mb, mf, ml, mo, mocc = margins
+    marg = jnp.stack([ml, mo, mocc, mb, mf])                 # MIN_KEYS order
     ae = jnp.abs(e) * g
     du = (u_app - st.u_prev) / T
     scales = jnp.asarray(PENALTY_SCALES, t_k.dtype)
-    pen = jnp.exp(-jnp.minimum(marg[:4], 50.0 * scales) / scales) * g
+    pen_m = jnp.stack([mb, mf, ml, mo])                      # PENALTY_SCALES order
+    pen = jnp.exp(-jnp.minimum(pen_m, 50.0 * scales) / scales) * g
     incr = jnp.concatenate([ae * ae, ae, t_k * ae, g * jnp.stack([jnp.sum(u_app * u_app), jnp.sum(du * du)]), pen])
     band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
     run = Running(
@@ -275,7 +277,9 @@ def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, r
     rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
            "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
            "pixel": jnp.stack([tr.m, tr.n]), "error": e, "control": u_app, "status": status,
-           **{k_: aux[k_] for k_ in ("beta", "h_hat", "vartheta_hat", "f", "sel")}}
+           # the scenario's own internal state (a failed one's controller was fed ``ref``)
+           **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
+           "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}
     return new, run, rec
 
 
@@ -313,15 +317,17 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     B = block_size(cfg)
     n_blocks = math.ceil(cfg.n_control / B)
 
+    keep = cfg.record_every > 0
+
+    def inner(c, _):
+        s2, r2, rec = step(*c, sc, cfg, controller, ref)
+        return (s2, r2), (rec if keep else None)
+
     def block(carry, _):
-        st, run = carry
-        st, run, rec = step(st, run, sc, cfg, controller, ref)
-        if B > 1:
-            def inner(c, _):
-                s2, r2, _rec = step(*c, sc, cfg, controller, ref)
-                return (s2, r2), None
-            (st, run), _ = jax.lax.scan(inner, (st, run), None, length=B - 1)
-        return (st, run), (rec if cfg.record_every > 0 else None)
+        # One scan per block traces ``step`` once (compile time matters for grad);
+        # the block's record is its first instant's.
+        carry, recs = jax.lax.scan(inner, carry, None, length=B)
+        return carry, (jax.tree_util.tree_map(lambda x: x[0], recs) if keep else None)
 
     if cfg.checkpoint:
         block = jax.checkpoint(block)

@@ -1,0 +1,99 @@
+"""jax.grad of a tracking cost w.r.t. every gain against float64 central finite
+differences, and finite gradients through failures."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ftibvs_jax as fj
+
+GAINS = ("K1", "K2", "gamma1", "sigma1", "gamma2", "sigma2", "kappa_m", "kappa_n", "kappa_p", "k1", "k2")
+
+
+def _flat(g):
+    return jnp.concatenate([jnp.ravel(getattr(g, k)) for k in GAINS])
+
+
+def _unflat(x, like):
+    out, i = {}, 0
+    for k in GAINS:
+        n = int(np.size(getattr(like, k)))
+        out[k] = x[i:i + n].reshape(np.shape(getattr(like, k)))
+        i += n
+    return like.replace(**out)
+
+
+def _cost_fn(sc, cfg):
+    def cost(logx):
+        gains = _unflat(jnp.exp(logx), sc.gains)
+        _, run, _ = fj.rollout(sc.replace(gains=gains), cfg)
+        return (run.get("ise_m") + 10.0 * run.get("ise_n") + 100.0 * run.get("effort")) / cfg.duration
+    return cost
+
+
+def _check(name, duration, rtol=1e-5, checkpoint=False):
+    sc, cfg, _ = fj.load(name)
+    cfg = cfg.replace(duration=duration, record_every=0, checkpoint=checkpoint)
+    x0 = jnp.log(_flat(sc.gains))
+    g = np.asarray(jax.jit(jax.grad(_cost_fn(sc, cfg)))(x0))
+    assert np.all(np.isfinite(g))
+    h = 1e-5
+    # all 2n perturbed rollouts in one vmapped call (one compilation)
+    E = h * jnp.eye(x0.size)
+    vals = np.asarray(jax.jit(jax.vmap(_cost_fn(sc, cfg)))(jnp.concatenate([x0 + E, x0 - E])))
+    fd = (vals[:x0.size] - vals[x0.size:]) / (2 * h)
+    scale = np.max(np.abs(fd))
+    rel = np.abs(g - fd) / np.maximum(np.abs(fd), 1e-3 * scale)
+    return g, fd, rel
+
+
+def test_grad_case1_every_gain_matches_finite_differences():
+    g, fd, rel = _check("case1", 5.0)
+    assert np.all(rel < 1e-5), (g, fd, rel)
+    # no obstacle: k1, k2, kappa_p have no effect on Case I
+    np.testing.assert_array_equal(g[-3:], 0.0)
+
+
+def test_grad_case2_with_an_active_obstacle_matches_finite_differences():
+    g, fd, rel = _check("case2", 11.0, checkpoint=True)
+    assert np.all(rel < 1e-5), (g, fd, rel)
+    assert np.all(np.abs(g[-3:]) > 0)  # the obstacle gains matter here
+
+
+def test_checkpointed_gradient_equals_plain():
+    sc, cfg, _ = fj.load("case2")
+    cfg = cfg.replace(duration=3.0, record_every=0)
+    x0 = jnp.log(_flat(sc.gains))
+    g1 = jax.grad(_cost_fn(sc, cfg))(x0)
+    g2 = jax.grad(_cost_fn(sc, cfg.replace(checkpoint=True)))(x0)
+    np.testing.assert_allclose(g1, g2, rtol=1e-10)
+
+
+def test_gradient_finite_through_failures_in_a_batch():
+    """A batch with a colliding scenario: the batch-mean cost has a finite gradient and
+    the colliding scenario does not change the others' gradients."""
+    sc, cfg, _ = fj.load("case2")
+    cfg = cfg.replace(duration=20.0, record_every=0)
+    bad = sc.replace(gains=sc.gains.replace(k1=np.asarray(1e-9), k2=np.asarray(1e-9)))
+    batch = fj.stack([sc, bad])
+
+    def cost(K1, batch):
+        b = batch.replace(gains=batch.gains.replace(K1=jnp.broadcast_to(K1, batch.gains.K1.shape)))
+        st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(b)
+        return run.get("ise_m") + run.get("ise_n"), st.status
+
+    jac = jax.jit(jax.jacrev(lambda k, b: cost(k, b)[0]))
+    status = np.asarray(jax.jit(cost)(sc.gains.K1, batch)[1])
+    assert status[0] == 0 and status[1] != 0
+    J = np.asarray(jac(jnp.asarray(sc.gains.K1), batch))
+    assert np.all(np.isfinite(J)) and np.any(J[1] != 0)
+    # the same compiled function on a failure-free batch of the same shape
+    J_ok = np.asarray(jac(jnp.asarray(sc.gains.K1), fj.stack([sc, sc])))
+    np.testing.assert_allclose(J[0], J_ok[0], rtol=1e-12)
+
+
+def test_smoothed_sig_gives_finite_gradient_at_eta_zero():
+    from ftibvs_jax._math import sig
+    assert float(jax.grad(lambda x: sig(x, 0.5))(0.0)) == 0.0          # exact law: subgradient 0
+    assert float(jax.grad(lambda x: sig(x, 0.5, 1e-2))(0.0)) == pytest.approx(10.0)  # eps^-1/2
+    assert float(jax.grad(lambda x: sig(x, 1.5))(0.0)) == 0.0

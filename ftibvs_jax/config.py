@@ -29,6 +29,8 @@ class SimConfig:
       smooth_sig: eps of the optional smoothing of sig(x)^a (0 = exact law, DESIGN 7).
       noise: apply the scenario's sensor-noise standard deviations (needs a key).
       delay: control delay in whole control periods (>= 0).
+      progress: print progress (instants done, rate) to stderr about once a second
+        from inside the scan (for long single runs; host callback per block).
     """
 
     duration: float = 60.0
@@ -42,6 +44,7 @@ class SimConfig:
     smooth_sig: float = 0.0
     noise: bool = False
     delay: int = 0
+    progress: bool = False
 
     def __post_init__(self):
         # SimConfig is static (not a pytree), so eager checks here are safe.

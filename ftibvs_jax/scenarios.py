@@ -13,7 +13,7 @@ from .params import Scenario, scenario_from_dict, scenario_to_dict
 
 NAMES = ("case1", "case2", "experiment")
 _SIM_KEYS = {f for f in SimConfig.__dataclass_fields__}
-_TOP_KEYS = {"name", "description", "sim"}
+META_KEYS = ("name", "description", "marks")  # optional top-level keys
 
 
 def scenario_path(name: str) -> Path:
@@ -24,10 +24,10 @@ def scenario_path(name: str) -> Path:
 
 
 def parse(d: dict) -> tuple[Scenario, SimConfig, dict]:
-    """A parsed TOML document -> (Scenario, SimConfig, meta {name, description})."""
+    """A parsed TOML document -> (Scenario, SimConfig, meta {name, description, marks})."""
     d = dict(d)
     sim = dict(d.pop("sim", {}))
-    meta = {k: d.pop(k) for k in ("name", "description") if k in d}
+    meta = {k: d.pop(k) for k in META_KEYS if k in d}
     bad = set(sim) - _SIM_KEYS
     if bad:
         raise ValueError(f"unknown key(s) {sorted(bad)} in [sim]; allowed: {sorted(_SIM_KEYS)}")

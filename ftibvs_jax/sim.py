@@ -327,12 +327,35 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
         # One scan per block traces ``step`` once (compile time matters for grad);
         # the block's record is its first instant's.
         carry, recs = jax.lax.scan(inner, carry, None, length=B)
+        if cfg.progress:
+            jax.debug.callback(_progress, carry[0].k, cfg.n_control, cfg.control_period)
         return carry, (jax.tree_util.tree_map(lambda x: x[0], recs) if keep else None)
 
     if cfg.checkpoint:
         block = jax.checkpoint(block)
     (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), None, length=n_blocks)
     return st, run, recs
+
+
+_PROGRESS = {"t0": None, "last": 0.0}
+
+
+def _progress(k, K, T):
+    """Host callback: a progress line at most once a second (k may be batched)."""
+    import sys
+    import time
+    k = int(np.max(np.asarray(k)))
+    now = time.perf_counter()
+    if _PROGRESS["t0"] is None or k <= 0 or now < _PROGRESS["t0"]:
+        _PROGRESS["t0"], _PROGRESS["last"] = now, now
+    if now - _PROGRESS["last"] >= 1.0 or k >= K:
+        el = max(now - _PROGRESS["t0"], 1e-9)
+        eta = el * (K - k) / max(k, 1)
+        print(f"\r  {k}/{K} instants ({k * T:.1f} s simulated), {k / el:,.0f} instants/s, ETA {eta:.0f} s",
+              end="\n" if k >= K else "", file=sys.stderr, flush=True)
+        _PROGRESS["last"] = now
+        if k >= K:
+            _PROGRESS["t0"] = None
 
 
 def validate_scenario(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER) -> None:

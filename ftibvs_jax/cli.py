@@ -1,0 +1,163 @@
+"""`ftibvs`: simulate a scenario, reproduce the paper, animate a run."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def _setup(dtype: str = "float64"):
+    import jax
+    jax.config.update("jax_enable_x64", True)
+
+
+def _load(src: str, args):
+    import ftibvs_jax as fj
+    sc, cfg, meta = fj.load(src)
+    over = {}
+    for k, a in (("duration", "duration"), ("dt", "dt"), ("control_period", "control_period"), ("dtype", "dtype")):
+        v = getattr(args, a, None)
+        if v is not None:
+            over[k] = v
+    if "dt" in over and "control_period" not in over and cfg.control_period < over["dt"]:
+        over["control_period"] = over["dt"]
+    return sc, cfg.replace(**over), meta
+
+
+def run_one(sc, cfg, meta, out_dir, figures=True, controller=None, quiet=False):
+    """Simulate one scenario and write trajectory, summary, scenario file and figures."""
+    import ftibvs_jax as fj
+    from ftibvs_jax import io
+    long_run = cfg.n_control * cfg.substeps > 20000
+    t0 = time.perf_counter()
+    res = fj.simulate(sc, cfg.replace(progress=long_run and not quiet, record_every=max(cfg.record_every, 1)),
+                      controller or fj.FTIBVSC())
+    wall = time.perf_counter() - t0
+    s = io.write_run(out_dir, res, sc, cfg, meta, wall)
+    if figures:
+        from ftibvs_jax import plotting
+        plotting.save_all(res.record, sc, out_dir, marks=(meta or {}).get("marks", ()), title=(meta or {}).get("name", ""))
+    return res, s
+
+
+def _line(name, s):
+    mm = s["min_margins"]
+    f = lambda x: "inf" if x is None else f"{x:.3f}"
+    ev = "-" if s["event"] is None else f"{s['event']['cause']} at {s['event']['time']:.2f} s"
+    return (f"| {name} | {s['status']} | {ev} | {f(mm['leader'])} | {f(mm['obstacle'])} | {f(mm['occlusion'])} | "
+            f"{f(mm['boundary'])} | {s['final_error'][0]:.3f}, {s['final_error'][1]:.3f} |")
+
+
+HEADER = ("| run | status | first event | min leader clearance (m) | min obstacle clearance (m) | "
+          "min occlusion margin (m) | min boundary margin (px) | final (e_m, e_n) (px) |\n|---|---|---|---|---|---|---|---|")
+
+
+def cmd_simulate(args):
+    _setup()
+    sc, cfg, meta = _load(args.scenario, args)
+    res, s = run_one(sc, cfg, meta, args.out, figures=not args.no_figures)
+    print(HEADER)
+    print(_line(meta.get("name", args.scenario), s))
+    print(f"wrote {args.out}/trajectory.npz, summary.json, scenario.toml" + ("" if args.no_figures else " and figures"))
+    return 0
+
+
+def reproduce(out: str, dtype=None, figures=True) -> dict:
+    """Run Case I, Case II, the experiment and Case II with k1 = k2 = 0; write every figure."""
+    import numpy as np
+
+    import ftibvs_jax as fj
+    from ftibvs_jax import io, plotting
+    out = Path(out)
+    results, lines = {}, []
+    runs = [("case1", None), ("case2", None), ("experiment", None), ("case2_k1k2_0", "case2")]
+    for name, base in runs:
+        print(f"{name} ...", file=sys.stderr, flush=True)
+        sc, cfg, meta = fj.load(base or name)
+        if dtype:
+            cfg = cfg.replace(dtype=dtype)
+        meta = dict(meta, name=name)
+        validate = True
+        if name == "case2_k1k2_0":
+            sc = sc.replace(gains=sc.gains.replace(k1=np.asarray(0.0), k2=np.asarray(0.0)))
+            meta["description"] = "Case II with the obstacle terms off (k1 = k2 = 0): must collide"
+            validate = False
+        t0 = time.perf_counter()
+        res = fj.simulate(sc, cfg.replace(progress=True), validate=validate)
+        s = io.write_run(out / name, res, sc, cfg, meta, time.perf_counter() - t0)
+        if figures:
+            plotting.save_all(res.record, sc, out / name, marks=meta.get("marks", ()), title=name)
+        results[name] = (sc, res, s)
+        lines.append(_line(name, s))
+    if figures:  # Fig. 7a-style comparison: the obstacle-blind follower collides
+        plt = plotting._plt()
+        sc2, r2, _ = results["case2"]
+        _, rb, _ = results["case2_k1k2_0"]
+        ax = plotting.phase_plane(r2.record, sc2, marks=(0, 10, 45, 80))
+        k = int(np.nonzero(rb.record["status"])[0][0]) if np.any(rb.record["status"]) else None
+        rec_b = {kk: v[: (k + 1) if k is not None else None] for kk, v in rb.record.items()}
+        plotting.phase_plane(rec_b, sc2, ax=ax, label="k1 = k2 = 0", color="tab:green", show_leader=False)
+        if k is not None:
+            ax.plot(*rb.record["follower"][k, :2], "kx", ms=9, label="collision")
+        ax.legend(fontsize=8)
+        ax.figure.tight_layout()
+        ax.figure.savefig(out / "case2_comparison.png", dpi=110)
+        plt.close(ax.figure)
+    table = HEADER + "\n" + "\n".join(lines) + "\n"
+    (out / "reproduce.md").write_text(table)
+    print(table)
+    return results
+
+
+def cmd_reproduce(args):
+    _setup()
+    reproduce(args.out, dtype=args.dtype, figures=not args.no_figures)
+    print(f"wrote {args.out}/<run>/... and {args.out}/reproduce.md")
+    return 0
+
+
+def cmd_animate(args):
+    _setup()
+    from ftibvs_jax import animate
+    info = animate.animate(args.source, args.out, fps=args.fps, speed=args.speed, progress=True)
+    print(f"wrote {info['path']} ({info['frames']} frames)")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="ftibvs", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("simulate", help="simulate one scenario (a shipped name or a TOML file)")
+    s.add_argument("scenario", help="case1 | case2 | experiment | path/to/scenario.toml")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--duration", type=float, help="simulated time (s)")
+    s.add_argument("--dt", type=float, help="RK4 step (s)")
+    s.add_argument("--control-period", dest="control_period", type=float, help="controller period T_c (s), a multiple of dt")
+    s.add_argument("--dtype", choices=("float32", "float64"))
+    s.add_argument("--no-figures", action="store_true")
+    s.set_defaults(fn=cmd_simulate)
+    r = sub.add_parser("reproduce", help="run the paper's scenarios and write every figure")
+    r.add_argument("--out", required=True)
+    r.add_argument("--dtype", choices=("float32", "float64"))
+    r.add_argument("--no-figures", action="store_true")
+    r.set_defaults(fn=cmd_reproduce)
+    a = sub.add_parser("animate", help="animated replay (world + camera view) as GIF or MP4")
+    a.add_argument("source", help="a run folder / trajectory.npz written by simulate, or a scenario name/file")
+    a.add_argument("--out", required=True, help="FILE.gif or FILE.mp4")
+    a.add_argument("--fps", type=int, default=20)
+    a.add_argument("--speed", type=float, default=1.0, help="playback speed (simulated s per real s)")
+    a.set_defaults(fn=cmd_animate)
+    c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines on Case I and Case II")
+    c.add_argument("--out", required=True)
+    c.set_defaults(fn=lambda args: __import__("ftibvs_jax.compare", fromlist=["main"]).main(args))
+    args = p.parse_args(argv)
+    try:
+        return args.fn(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

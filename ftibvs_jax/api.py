@@ -37,19 +37,15 @@ def _run(sc, cfg, controller, key):
     return rollout(sc, cfg, controller, key)
 
 
-_single = jax.jit(_run, static_argnames=("cfg", "controller"))
-
-
-@jax.jit
-def _noop(x):
-    return x
+# The controller is a pytree argument (traced parameters, static switches).
+_single = jax.jit(_run, static_argnames=("cfg",))
 
 
 def _batched_fn(sc, cfg, controller, keys):
     return jax.vmap(lambda s, k: rollout(s, cfg, controller, k))(sc, keys)
 
 
-_batched = jax.jit(_batched_fn, static_argnames=("cfg", "controller"))
+_batched = jax.jit(_batched_fn, static_argnames=("cfg",))
 
 
 def _to_result(out) -> Result:

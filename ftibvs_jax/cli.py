@@ -120,9 +120,16 @@ def cmd_reproduce(args):
 def cmd_animate(args):
     _setup()
     from ftibvs_jax import animate
-    info = animate.animate(args.source, args.out, fps=args.fps, speed=args.speed, progress=True)
+    info = animate.animate(args.source, args.out, fps=args.fps, speed=args.speed, max_frames=args.max_frames,
+                           progress=True)
     print(f"wrote {info['path']} ({info['frames']} frames)")
     return 0
+
+
+def cmd_compare(args):
+    _setup()
+    from ftibvs_jax import compare
+    return compare.main(args)
 
 
 def main(argv=None) -> int:
@@ -147,14 +154,15 @@ def main(argv=None) -> int:
     a.add_argument("--out", required=True, help="FILE.gif or FILE.mp4")
     a.add_argument("--fps", type=int, default=20)
     a.add_argument("--speed", type=float, default=1.0, help="playback speed (simulated s per real s)")
+    a.add_argument("--max-frames", dest="max_frames", type=int, default=None, help="cap on the number of frames")
     a.set_defaults(fn=cmd_animate)
     c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines on Case I and Case II")
     c.add_argument("--out", required=True)
-    c.set_defaults(fn=lambda args: __import__("ftibvs_jax.compare", fromlist=["main"]).main(args))
+    c.set_defaults(fn=cmd_compare)
     args = p.parse_args(argv)
     try:
         return args.fn(args)
-    except ValueError as exc:
+    except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

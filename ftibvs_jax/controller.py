@@ -1,7 +1,8 @@
 """The FTIBVSC: error transform (32), G, H, xi (33), control (36), adaptive law (37),
 velocity observer (38); and the controller interface every law implements.
 
-A controller is a static, hashable object with
+A controller is a pytree (its switches static fields, its parameters array leaves,
+so they can be vmapped and differentiated) with
   ``init(scenario) -> internal``   (a pytree: the controller's own state), and
   ``control(obs, internal, scenario, config) -> (v_f, omega_f, internal', aux)``,
 where ``obs`` holds only what the robot senses (pixel, theta_lf, LiDAR readings;
@@ -11,12 +12,10 @@ later (explicit Euler over T_c, DESIGN 3). ``aux`` is a dict with the keys of
 """
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 
 from ._math import safe_div, safe_log, sig
-from ._types import Array, pytree_dataclass
+from ._types import Array, pytree_dataclass, static_field
 from .boundary import mu, project_rate
 from .camera import pq
 from .config import SimConfig
@@ -58,7 +57,7 @@ def error_transform(e, bL, bH):
     return safe_log(aL) - safe_log(aH), iL + iH, -iL, -iH
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FTIBVSC:
     """The paper's fixed-time IBVS controller, eqs. (17)-(38), exactly as printed.
 
@@ -67,11 +66,11 @@ class FTIBVSC:
     obstacle terms of (18)-(21) (k1 = k2 = 0), ``linear`` replaces sig(eta)^{3/2} and
     sig(eta)^{1/2} by eta (an asymptotic, not fixed-time, law).
     """
-    freeze_h: bool = False
-    no_observer: bool = False
-    no_obstacles: bool = False
-    linear: bool = False
-    name: str = "ftibvsc"
+    freeze_h: bool = static_field(default=False)
+    no_observer: bool = static_field(default=False)
+    no_obstacles: bool = static_field(default=False)
+    linear: bool = static_field(default=False)
+    name: str = static_field(default="ftibvsc")
 
     def init(self, sc: Scenario) -> FTState:
         r = sc.robots

@@ -10,7 +10,8 @@ import numpy as np
 
 from .config import SimConfig
 from .params import Scenario
-from .sim import DEFAULT_CONTROLLER, STATUS_NAMES, Running, SimState, rollout, validate_scenario
+from .sim import DEFAULT_CONTROLLER, STATUS_NAMES, Running, SimState, rollout
+from .validation import validate_batch, validate_scenario
 
 
 @dataclasses.dataclass
@@ -84,11 +85,7 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
     """Simulate a batched Scenario (every leaf has a leading batch axis B) in one call."""
     B = batch_size(sc)
     if validate:
-        for i in range(B):
-            try:
-                validate_scenario(jax.tree_util.tree_map(lambda x: np.asarray(x)[i], sc), cfg, controller)
-            except ValueError as exc:
-                raise ValueError(f"scenario {i} of the batch: {exc}") from None
+        validate_batch(sc, cfg)
     if keys is None:
         keys = jnp.zeros((B, 2), jnp.uint32)
     return _to_result(_batched(sc, cfg, controller, keys))

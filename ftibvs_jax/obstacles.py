@@ -63,7 +63,8 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
     fx, fy = cx - xf, cy - yf                      # c - P_f
     r_jf = jnp.sqrt(fx * fx + fy * fy) - obs.radii
     # cross(P_l - P_f, c - P_f) > 0  <=>  left of Line 0 looking from R_f to R_l.
-    left = jnp.where((-ux) * fy - (-uy) * fx > 0, 1.0, 0.0)
+    # (astype, not where(.., 1.0, 0.0): Python floats would be float64 under x64)
+    left = ((-ux) * fy - (-uy) * fx > 0).astype(lam.dtype)
     # C(P) = -sin(th_l) P_x + cos(th_l) P_y, differences only (rotation invariant).
     lateral = -sl * fx + cl * fy
     return Lidar(lam=lam, d=dist - obs.radii, r_jf=r_jf, left=left, lateral=lateral,

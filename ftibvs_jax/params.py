@@ -151,7 +151,8 @@ DEFAULTS = {
     "noise": {"pixel": 0.0, "theta_lf": 0.0, "lidar": 0.0},
 }
 
-_CLASSES = {"camera": Camera, "camera_model": Camera, "robots": Robots, "leader": Leader,
+# Scenario table name -> pytree class (public: the study packages build scenarios from it).
+TABLES = _CLASSES = {"camera": Camera, "camera_model": Camera, "robots": Robots, "leader": Leader,
             "obstacles": Obstacles, "boundary": Boundary, "gains": Gains, "noise": Noise}
 
 

@@ -113,3 +113,19 @@ def test_float64_without_x64_is_a_clear_error():
             fj.rollout(SC, CFG)
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_check_batch_reports_each_scenarios_first_failure():
+    sc2, cfg2, _ = fj.load("case2")
+    good = scenario_to_dict(sc2)
+    variants = [{}, {"gains.gamma1": 0.0}, {"robots.follower0": [-3.0, 0.0, 1.2]},
+                {"obstacles.centers": [[-1.5, 0.0], [-11.0, 17.5], [-11.0, 22.5], [11.3599, 2.7059]]}]
+    scs = [scenario_from_dict(with_(v, base=good)) for v in variants]
+    why = fj.check_batch(fj.stack(scs), cfg2)
+    assert list(why) == ["", "gains.gamma1 <= 0", "assumption3_fov", "assumption3_occlusion"]
+    for s, w in zip(scs, why):  # the same verdicts as the one-scenario path
+        try:
+            fj.validate_scenario(s, cfg2)
+            assert w == ""
+        except ValueError:
+            assert w != ""

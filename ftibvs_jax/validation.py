@@ -1,0 +1,148 @@
+"""Eager input checks, vectorised over a batch (NumPy + the library's own geometry).
+
+``check_batch`` gives every scenario of a batch its first failing check ("" = valid);
+``validate_scenario`` raises that check's message (naming the field and the allowed
+range) for one scenario. Both run before any rollout is compiled.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .boundary import bounds31
+from .config import SimConfig
+from .params import Scenario
+from .sim import DEFAULT_CONTROLLER, _sense, init_state
+
+_POSITIVE = ([("camera", k) for k in ("a_m", "a_n")] + [("camera_model", k) for k in ("a_m", "a_n")]
+             + [("robots", k) for k in ("r_l", "r_f", "h", "h_hat0", "v_max", "omega_max")]
+             + [("boundary", k) for k in ("beta_inf_m", "beta_inf_n", "epsilon", "delta11", "delta12",
+                                          "delta21", "delta22", "delta_d")]
+             + [("gains", k) for k in ("K1", "K2", "gamma1", "sigma1", "gamma2", "sigma2", "kappa_m",
+                                       "kappa_n", "kappa_p", "k1", "k2")]
+             + [("obstacles", "radii")])
+_BETA = ("beta_mL", "beta_mH", "beta_nL", "beta_nH")
+
+
+def _initial_truth(sc: Scenario, cfg: SimConfig):
+    """What the sensors read at t = 0, for every scenario of the batch (eager vmap)."""
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    sc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc)
+    cfg0 = cfg.replace(noise=False)
+
+    def one(s):
+        return _sense(init_state(s, cfg0, DEFAULT_CONTROLLER), s, cfg0, None)[1]
+    tr = jax.vmap(one)(sc)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), tr)
+
+
+def _checks(sc: Scenario, cfg: SimConfig):
+    """[(reason, bad [B], message(i))] in the order they are reported."""
+    f = lambda x: np.asarray(x, np.float64)
+    B = int(np.shape(sc.robots.h)[0])
+    out = []
+
+    def add(reason, bad, msg):
+        out.append((reason, np.asarray(bad, bool).reshape(B, -1).any(axis=1), msg))
+
+    row = lambda a, i: np.asarray(a)[i].tolist()
+    for table in ("camera", "camera_model", "robots", "leader", "obstacles", "boundary", "gains", "noise"):
+        for k, v in vars(getattr(sc, table)).items():
+            a = f(v)
+            bad = np.isnan(a) | (np.isinf(a) & (k not in ("v_max", "omega_max")))
+            add(f"{table}.{k} not finite", bad.reshape(B, -1),
+                lambda i, t=table, k=k, a=a: f"{t}.{k} must be finite, got {row(a, i)}")
+    for t, k in _POSITIVE:
+        a = f(getattr(getattr(sc, t), k))
+        add(f"{t}.{k} <= 0", ~(a > 0).reshape(B, -1),
+            lambda i, t=t, k=k, a=a: f"{t}.{k} must be > 0 (allowed range (0, inf)), got {row(a, i)}")
+    for k in ("pixel", "theta_lf", "lidar"):
+        a = f(getattr(sc.noise, k))
+        add(f"noise.{k} < 0", ~(a >= 0), lambda i, k=k, a=a: f"noise.{k} must be >= 0, got {row(a, i)}")
+    lt = f(sc.leader.t)
+    add("leader.t", (lt[:, 0] != 0) | (np.diff(lt, axis=1) <= 0).any(axis=1),
+        lambda i: f"leader.t must start at 0 and increase strictly, got {row(lt, i)}")
+    bd = jax.tree_util.tree_map(f, sc.boundary)
+    for s in ("m", "n"):
+        lo, d, hi = getattr(bd, f"{s}_min"), getattr(bd, f"{s}_d"), getattr(bd, f"{s}_max")
+        add(f"boundary.{s}_d", ~((lo < d) & (d < hi)),
+            lambda i, s=s, lo=lo, d=d, hi=hi: f"boundary.{s}_d must lie in ({s}_min, {s}_max) = ({lo[i]}, {hi[i]}), got {d[i]}")
+    lower, upper = (f(x).T for x in bounds31(bd))  # [B, 4]
+    eps, b0 = bd.epsilon[:, None], bd.beta0
+    for j, nm in enumerate(_BETA):
+        lo_j, hi_j = -lower[:, j] - eps[:, 0], upper[:, j] + eps[:, 0]
+        # closed interval: at its ends p(beta) = 1 and (17) stops outward motion
+        add("boundary.beta0 outside (31)", ~((lo_j <= b0[:, j]) & (b0[:, j] <= hi_j)),
+            lambda i, j=j, nm=nm, lo_j=lo_j, hi_j=hi_j: (
+                f"boundary.beta0[{j}] ({nm}) must lie in the admissible interval of (31) "
+                f"[-lower - eps, upper + eps] = [{lo_j[i]:.6g}, {hi_j[i]:.6g}], got {b0[i, j]:.6g}"))
+    for s, (jL, jH) in (("m", (0, 1)), ("n", (2, 3))):
+        add("boundary.beta0 must contain 0", ~((b0[:, jL] < 0) & (0 < b0[:, jH])),
+            lambda i, s=s, jL=jL, jH=jH: (f"boundary.beta0 interval for e_{s} (beta_{s}L, beta_{s}H) = "
+                                          f"({b0[i, jL]}, {b0[i, jH]}) must be non-empty and contain 0 "
+                                          f"(beta_{s}L < 0 < beta_{s}H)"))
+    if any(len(x) and x[1].any() for x in out):
+        return out  # the geometry below needs sane parameters
+
+    # Assumption 3 at t = 0, with the library's own camera and Line 0 geometry.
+    tr = _initial_truth(sc, cfg)
+    add("assumption3_behind", ~(tr.x_pf > 0),
+        lambda i: f"initial poses put the feature behind the camera (x_pf = {tr.x_pf[i]:.6g} m, must be > 0)")
+    m, n = tr.m, tr.n
+    add("assumption3_fov", ~((bd.m_min <= m) & (m <= bd.m_max) & (bd.n_min <= n) & (n <= bd.n_max)),
+        lambda i: (f"Assumption 3: initial pixel (m, n) = ({m[i]:.6g}, {n[i]:.6g}) must lie in the FOV box (10) "
+                   f"[{bd.m_min[i]}, {bd.m_max[i]}] x [{bd.n_min[i]}, {bd.n_max[i]}]"))
+    em, en = m - bd.m_d, n - bd.n_d
+    add("initial_error_outside_beta0", ~((b0[:, 0] < em) & (em < b0[:, 1]) & (b0[:, 2] < en) & (en < b0[:, 3])),
+        lambda i: (f"initial error (e_m, e_n) = ({em[i]:.6g}, {en[i]:.6g}) must lie inside the initial "
+                   f"boundaries (14): ({b0[i, 0]}, {b0[i, 1]}) x ({b0[i, 2]}, {b0[i, 3]})"))
+    rl, rf = f(sc.robots.r_l), f(sc.robots.r_f)
+    add("assumption3_robots_collide", ~(tr.d_lf >= rl + rf),
+        lambda i: (f"Assumption 3: robots collide at t = 0 (d_lf = {tr.d_lf[i]:.6g} m, must be >= r_l + r_f "
+                   f"= {rl[i] + rf[i]:.6g} m)"))
+    if tr.lidar is not None:
+        li = tr.lidar
+        first = lambda bad, i: int(np.nonzero(bad[i])[0][0])
+        bad_f = ~(li.r_jf > rf[:, None])
+        add("assumption3_follower_in_obstacle", bad_f,
+            lambda i: (lambda j: f"Assumption 3: follower inside obstacle {j} at t = 0 (r_jf = {li.r_jf[i, j]:.6g} m, "
+                                 f"must be > r_f = {rf[i]} m); move obstacles.centers[{j}]")(first(bad_f, i)))
+        bad_o = (li.lam > 0) & (li.lam < 1) & ~(li.d > 0)
+        add("assumption3_occlusion", bad_o,
+            lambda i: (lambda j: f"Assumption 3: obstacle {j} occludes the leader at t = 0 (d_j = {li.d[i, j]:.6g} m, "
+                                 f"must be > 0); move obstacles.centers[{j}]")(first(bad_o, i)))
+        C, R, l0 = f(sc.obstacles.centers), f(sc.obstacles.radii), f(sc.robots.leader0)
+        dl = np.hypot(C[..., 0] - l0[:, None, 0], C[..., 1] - l0[:, None, 1]) - R
+        bad_l = ~(dl > rl[:, None])
+        add("assumption3_leader_in_obstacle", bad_l,
+            lambda i: (lambda j: f"Assumption 3: leader inside obstacle {j} at t = 0 (clearance {dl[i, j]:.6g} m, "
+                                 f"must be > r_l = {rl[i]} m); move obstacles.centers[{j}]")(first(bad_l, i)))
+    return out
+
+
+def check_batch(sc: Scenario, cfg: SimConfig) -> np.ndarray:
+    """The first failing check of each scenario of a batched Scenario ([B] str, "" = valid)."""
+    checks = _checks(sc, cfg)
+    B = int(np.shape(sc.robots.h)[0])
+    why = np.full(B, "", dtype=object)
+    for reason, bad, _ in checks:
+        why[bad & (why == "")] = reason
+    return why
+
+
+def validate_scenario(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER) -> None:
+    """Eager checks of one scenario (no batch axis); raises ValueError naming the field
+    and its allowed range."""
+    batched = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], sc)
+    for _, bad, msg in _checks(batched, cfg):
+        if bad[0]:
+            raise ValueError(msg(0))
+
+
+def validate_batch(sc: Scenario, cfg: SimConfig) -> None:
+    """Raise for the first invalid scenario of a batch, naming it."""
+    for reason, bad, msg in _checks(sc, cfg):
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            raise ValueError(f"scenario {i} of the batch: {msg(i)}")

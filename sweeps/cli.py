@@ -1,0 +1,48 @@
+"""`ftibvs-sweep SPEC --out DIR`: run or resume a sweep (see sweeps/runner.py).
+
+SPEC is a spec TOML file or the name of a shipped spec (sweeps/specs/NAME.toml).
+Rerunning the same command resumes an interrupted sweep (finished chunks are skipped).
+On CPU, ``--devices N`` shards the batch over N host devices (one per core); it must be
+given before JAX initialises, which this CLI does for you (same as
+XLA_FLAGS=--xla_force_host_platform_device_count=N).
+Multi-host: ``--coordinator HOST:PORT --num-processes P --process-id I`` calls
+jax.distributed.initialize in each process (same command otherwise).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("spec", help="spec TOML path or shipped spec name")
+    ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
+    ap.add_argument("--n", type=int, default=None, help="override the spec's n")
+    ap.add_argument("--chunk-size", type=int, default=None, help="scenarios per chunk (default: the spec's)")
+    ap.add_argument("--devices", type=int, default=None, help="CPU host devices (one per core)")
+    ap.add_argument("--no-plots", action="store_true", help="skip the figures")
+    ap.add_argument("--no-progress", action="store_true", help="no progress line")
+    ap.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
+    ap.add_argument("--num-processes", type=int, default=None)
+    ap.add_argument("--process-id", type=int, default=None)
+    a = ap.parse_args(argv)
+    import jax
+    if a.devices:
+        jax.config.update("jax_num_cpu_devices", int(a.devices))
+    if a.coordinator:
+        jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
+                                   process_id=a.process_id)
+    jax.config.update("jax_enable_x64", True)
+    from .runner import run_sweep
+    try:
+        run_sweep(a.spec, a.out, chunk_size=a.chunk_size, progress=not a.no_progress, n=a.n,
+                  plots=not a.no_plots)
+    except ValueError as exc:
+        print(f"ftibvs-sweep: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

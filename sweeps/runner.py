@@ -1,0 +1,306 @@
+"""The sweep runner: one jitted, vmapped chunk, sharded over every JAX device.
+
+Devices. The batch axis of a chunk is partitioned over a 1-D ``jax.sharding.Mesh`` of all
+devices (``NamedSharding(mesh, PartitionSpec("batch"))``). On CPU, XLA runs a scan on one
+core per device, so give JAX one device per core *before jax is imported*::
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 ftibvs-sweep SPEC --out DIR
+    # or, in Python before any JAX computation:
+    jax.config.update("jax_num_cpu_devices", 2)
+
+(``ftibvs-sweep --devices N`` does the latter.) On a GPU host the mesh holds the GPUs.
+
+Multi-host. Under ``jax.distributed.initialize(...)`` the same code runs in every process:
+every process samples the same sweep (deterministic from the seed), the mesh spans the
+devices of all processes, each process feeds and reads back only the rows of its own
+devices and writes them as its part of each chunk (``chunks/*.p{I}of{P}.npz``); process 0
+waits for every part, then writes the tables, the summary and the figures.
+
+Chunks. The scenarios of each static group (distinct SimConfig: control period, delay)
+are cut into chunks of ``chunk_size`` (rounded up to a multiple of the device count); the
+last chunk is padded with copies of its last scenario (results dropped), so each group
+compiles once. A finished chunk is written atomically; a rerun skips it, so a killed
+sweep resumed with the same command ends with the same results as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+import ftibvs_jax as fj
+
+from . import store
+from .spec import Sweep, SweepSpec, load_spec
+
+METRIC_COLUMNS = (
+    "status", "status_name", "event_time", "min_clearance_leader", "min_clearance_obstacle",
+    "min_occlusion_margin", "min_boundary_margin", "min_fov_margin", "settle_m", "settle_n",
+    "final_error_m", "final_error_n", "rms_error_m", "rms_error_n", "peak_v", "peak_omega",
+    "effort", "ok_time")
+_CHUNK_KEYS = ("status", "event_time", "mins", "ints", "peaks", "settle", "final_error", "n_ok")
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named "batch" over ``devices`` (default: all devices of all processes)."""
+    return Mesh(np.asarray(jax.devices() if devices is None else devices), ("batch",))
+
+
+_FNS: dict = {}
+
+
+def chunk_function(cfg: fj.SimConfig, controller, mesh: Mesh):
+    """The jitted chunk: vmap of ``fj.rollout`` (metrics-only) sharded on the batch axis.
+
+    (scenarios [B], keys [B, 2]) -> dict of [B, ...] arrays (status, event_time, mins,
+    ints, peaks, settle, final_error, n_ok). Compiled once per (cfg, controller, mesh).
+    """
+    ck = (cfg, controller, tuple(d.id for d in mesh.devices.flat))
+    fn = _FNS.get(ck)
+    if fn is None:
+        shard = NamedSharding(mesh, PartitionSpec("batch"))
+
+        def run(sc, keys):
+            st, m, _ = jax.vmap(lambda s, k: fj.rollout(s, cfg, controller, k))(sc, keys)
+            return {"status": st.status, "event_time": st.event_time, "mins": m.mins,
+                    "ints": m.ints, "peaks": m.peaks, "settle": m.settle,
+                    "final_error": m.final_error, "n_ok": m.n_ok}
+
+        fn = _FNS[ck] = jax.jit(run, in_shardings=(shard, shard), out_shardings=shard)
+    return fn
+
+
+def _global_array(x: np.ndarray, sharding: NamedSharding):
+    # Each process provides the shards of its own devices (all processes hold x).
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _local_rows(arr) -> tuple[np.ndarray, np.ndarray]:
+    """(row indices, values) of the shards of ``arr`` addressable by this process."""
+    rows, vals, seen = [], [], set()
+    for s in arr.addressable_shards:
+        sl = s.index[0]
+        start = 0 if sl.start is None else sl.start
+        if start in seen:
+            continue  # a replicated shard
+        seen.add(start)
+        data = np.asarray(s.data)
+        rows.append(np.arange(start, start + data.shape[0]))
+        vals.append(data)
+    order = np.argsort([r[0] for r in rows])
+    return np.concatenate([rows[i] for i in order]), np.concatenate([vals[i] for i in order])
+
+
+def plan_chunks(sweep: Sweep, chunk_size: int, n_devices: int) -> list:
+    """[(group, chunk id, global indices)], chunk_size rounded up to a multiple of devices."""
+    plan = []
+    for g in range(len(sweep.configs)):
+        idx = np.flatnonzero(sweep.group == g)
+        for c in range(math.ceil(idx.size / chunk_size)):
+            plan.append((g, c, idx[c * chunk_size:(c + 1) * chunk_size]))
+    return plan
+
+
+def effective_chunk_size(chunk_size: int, n_devices: int) -> int:
+    return int(math.ceil(chunk_size / n_devices) * n_devices)
+
+
+def _take(sc, idx, dtype):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x[idx], dtype), sc)
+
+
+class Progress:
+    """One progress line on stderr: scenarios done, rate, ETA."""
+
+    def __init__(self, total: int, done: int, enabled: bool):
+        self.total, self.done0, self.done = total, done, done
+        self.t0 = time.perf_counter()
+        self.first = None
+        self.enabled = enabled and jax.process_index() == 0
+
+    def update(self, k: int):
+        self.done += k
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if self.first is None:  # the first chunk includes the compile: rate from the next ones
+            self.first = (now, self.done)
+        t_ref, d_ref = self.first if self.done > self.first[1] else (self.t0, self.done0)
+        el = now - t_ref
+        rate = (self.done - d_ref) / el if el > 0 else float("nan")
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        sys.stderr.write(f"\r[ftibvs-sweep] {self.done}/{self.total} scenarios "
+                         f"({100.0 * self.done / max(self.total, 1):5.1f}%)  {rate:,.0f} scen/s  "
+                         f"ETA {eta:,.0f} s   ")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _metrics_table(data: dict, cfgs: list, group: np.ndarray) -> dict:
+    from ftibvs_jax.sim import INT_KEYS
+    st = data["status"].astype(np.int64)
+    T_c = np.asarray([cfgs[g].control_period for g in group])
+    n_ok = data["n_ok"].astype(np.int64)
+    ok_time = n_ok * T_c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rms = np.sqrt(data["ints"][:, [INT_KEYS.index("ise_m"), INT_KEYS.index("ise_n")]]
+                      / ok_time[:, None])
+    rms[n_ok == 0] = np.nan
+    f64 = lambda x: np.asarray(x, np.float64)
+    mins = f64(data["mins"])
+    return {
+        "status": st, "status_name": np.asarray([fj.STATUS_NAMES[s] for s in st], dtype=object),
+        "event_time": f64(data["event_time"]),
+        "min_clearance_leader": mins[:, 0], "min_clearance_obstacle": mins[:, 1],
+        "min_occlusion_margin": mins[:, 2], "min_boundary_margin": mins[:, 3],
+        "min_fov_margin": mins[:, 4],
+        "settle_m": f64(data["settle"][:, 0]), "settle_n": f64(data["settle"][:, 1]),
+        "final_error_m": f64(data["final_error"][:, 0]), "final_error_n": f64(data["final_error"][:, 1]),
+        "rms_error_m": f64(rms[:, 0]), "rms_error_n": f64(rms[:, 1]),
+        "peak_v": f64(data["peaks"][:, 0]), "peak_omega": f64(data["peaks"][:, 1]),
+        "effort": f64(data["ints"][:, INT_KEYS.index("effort")]), "ok_time": f64(ok_time),
+    }
+
+
+def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = True,
+              n: int | None = None, plots: bool = True, devices=None, max_chunks: int | None = None,
+              quiet: bool = False) -> dict:
+    """Run (or resume) a sweep and return its table.
+
+    Args:
+      spec: a SweepSpec, a spec dict or a TOML path (see ``sweeps.spec.load_spec``).
+      out_dir: output folder (created; resumed when it holds the same sweep).
+      chunk_size: scenarios per chunk (default spec.chunk_size); fixed for a folder.
+      progress: print the progress line to stderr.
+      n: override spec.n.  plots: write figures.  devices: mesh devices (default all).
+      max_chunks: stop after computing this many new chunks (returns None; for tests).
+      quiet: do not print the summary.
+    Returns:
+      {column: numpy array [n]}: index, group, control_period, delay, the sampled
+      parameters and ``METRIC_COLUMNS`` (on every process under jax.distributed only
+      process 0 returns the table; the others return None).
+    Float64 groups turn on ``jax_enable_x64`` if it is off.
+    """
+    from . import summary as summ
+
+    spec = load_spec(spec)
+    out = Path(out_dir)
+    chunk_size = int(chunk_size or spec.chunk_size)
+    sweep = spec.build(n)
+    if any(c.dtype == "float64" for c in sweep.configs) and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    mesh = make_mesh(devices)
+    n_dev = mesh.devices.size
+    csize = effective_chunk_size(chunk_size, n_dev)
+    h = spec.hash()
+    manifest = {"name": spec.name, "hash": h, "n": sweep.n, "chunk_size": chunk_size,
+                "configs": [vars(c) for c in sweep.configs], "spec": spec.to_dict(),
+                "sampling": sweep.report, "jax": jax.__version__}
+    pid, nproc = jax.process_index(), jax.process_count()
+    if pid == 0:
+        store.open_folder(out, manifest)
+        store.atomic_write_text(out / "sampling.json", summ.json_dumps(sweep.report))
+    else:
+        _wait_for(out / store.MANIFEST)
+        store.open_folder(out, manifest)
+    plan = plan_chunks(sweep, csize, n_dev)
+    done = sum(idx.size for g, c, idx in plan if store.chunk_done(out, g, c))
+    prog = Progress(sweep.n, done, progress)
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    computed = 0
+    for g, c, idx in plan:
+        if store.chunk_done(out, g, c):
+            continue
+        if max_chunks is not None and computed >= max_chunks:
+            prog.close()
+            return None
+        cfg = sweep.configs[g]
+        pad = np.concatenate([idx, np.full(csize - idx.size, idx[-1], idx.dtype)])
+        sc = _take(sweep.scenarios, pad, np.dtype(cfg.dtype))
+        keys = sweep.keys[pad]
+        fn = chunk_function(cfg, sweep.controller, mesh)
+        res = fn(jax.tree_util.tree_map(lambda x: _global_array(x, shard), sc), _global_array(keys, shard))
+        part = {}
+        rows = None
+        for k in _CHUNK_KEYS:
+            r, v = _local_rows(res[k])
+            rows = r if rows is None else rows
+            part[k] = v
+        keep = rows < idx.size
+        part = {k: v[keep] for k, v in part.items()}
+        part["index"] = pad[rows[keep]]
+        part["hash"] = np.asarray(h)
+        path = store.part_path(out, g, c, pid, nproc)
+        if not path.exists():  # never overwrite a finished part
+            store.atomic_savez(path, **part)
+        computed += 1
+        prog.update(idx.size)
+    prog.close()
+    if pid != 0:
+        return None
+    for g, c, _ in plan:
+        _wait_for_chunk(out, g, c)
+    table = assemble(sweep, out, plan, h)
+    store.write_table(out, table)
+    s = summ.summarize(table, sweep)
+    store.atomic_write_text(out / "summary.json", summ.json_dumps(s))
+    text = summ.format_summary(s)
+    store.atomic_write_text(out / "summary.txt", text)
+    if not quiet:
+        print(text)
+    if plots:
+        from . import plots as pl
+        pl.write_figures(table, sweep, out / "figures")
+    return table
+
+
+def _wait_for(path: Path, timeout: float = 600.0):
+    t0 = time.time()
+    while not Path(path).exists():
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"waited {timeout} s for {path}")
+        time.sleep(0.05)
+
+
+def _wait_for_chunk(out, g, c, timeout: float = 600.0):
+    t0 = time.time()
+    while not store.chunk_done(out, g, c):
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"waited {timeout} s for chunk g{g} c{c} from the other processes")
+        time.sleep(0.05)
+
+
+def assemble(sweep: Sweep, out: Path, plan: list, h: str) -> dict:
+    """Read every finished chunk back into one table in scenario-index order."""
+    n = sweep.n
+    data = {}
+    for g, c, idx in plan:
+        ch = store.read_chunk(out, g, c)
+        if str(ch["hash"]) != h:
+            raise ValueError(f"chunk g{g} c{c} in {out} belongs to another sweep (hash {ch['hash']})")
+        if not np.array_equal(ch["index"], idx):
+            raise ValueError(f"chunk g{g} c{c} in {out} holds scenarios {ch['index'][:4]}..., expected "
+                             f"{idx[:4]}...: the folder was written with another chunking")
+        for k in _CHUNK_KEYS:
+            v = ch[k]
+            buf = data.setdefault(k, np.zeros((n,) + v.shape[1:], np.float64 if v.dtype.kind == "f" else v.dtype))
+            buf[idx] = v
+    cfgs = sweep.configs
+    table = {"index": np.arange(n), "group": sweep.group.copy(),
+             "control_period": np.asarray([cfgs[g].control_period for g in sweep.group]),
+             "delay": np.asarray([cfgs[g].delay for g in sweep.group], np.int64)}
+    table.update(_metrics_table(data, cfgs, sweep.group))
+    for k, v in sweep.params.items():
+        if k not in ("control.period", "control.delay"):
+            table[k] = v
+    return table

@@ -82,8 +82,6 @@ def _checks(sc: Scenario, cfg: SimConfig):
             lambda i, s=s, jL=jL, jH=jH: (f"boundary.beta0 interval for e_{s} (beta_{s}L, beta_{s}H) = "
                                           f"({b0[i, jL]}, {b0[i, jH]}) must be non-empty and contain 0 "
                                           f"(beta_{s}L < 0 < beta_{s}H)"))
-    if any(len(x) and x[1].any() for x in out):
-        return out  # the geometry below needs sane parameters
 
     # Assumption 3 at t = 0, with the library's own camera and Line 0 geometry.
     tr = _initial_truth(sc, cfg)

@@ -122,7 +122,7 @@ def test_check_batch_reports_each_scenarios_first_failure():
                 {"obstacles.centers": [[-1.5, 0.0], [-11.0, 17.5], [-11.0, 22.5], [11.3599, 2.7059]]}]
     scs = [scenario_from_dict(with_(v, base=good)) for v in variants]
     why = fj.check_batch(fj.stack(scs), cfg2)
-    assert list(why) == ["", "gains.gamma1 <= 0", "assumption3_fov", "assumption3_occlusion"]
+    assert list(why) == ["", "gains.gamma1 <= 0", "assumption3_fov", "assumption3_follower_in_obstacle"]
     for s, w in zip(scs, why):  # the same verdicts as the one-scenario path
         try:
             fj.validate_scenario(s, cfg2)

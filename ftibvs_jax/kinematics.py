@@ -62,8 +62,18 @@ def _rk4_increments(p: Pose, v1, v2, v4, w1, w2, w4, dt):
 
 
 def rk4_held(p: Pose, v, w, dt) -> Pose:
-    """One RK4 step of (1)-(3) with (v, omega) held constant over dt."""
-    return _rk4_increments(p, v, v, v, w, w, w, dt)
+    """One RK4 step of (1)-(3) with (v, omega) held constant over dt.
+
+    The same arithmetic as ``_rk4_increments`` with equal stage inputs: every stage
+    rotation is by a = omega dt / 2 and the step's is by 2a, so one cos_sin serves.
+    """
+    ca, sa = cos_sin(0.5 * dt * w)
+    c2, s2 = rotate(p.c, p.s, ca, sa)
+    c4, s4 = rotate(c2, s2, ca, sa)
+    x = p.x + dt / 6.0 * v * (p.c + 4.0 * c2 + c4)
+    y = p.y + dt / 6.0 * v * (p.s + 4.0 * s2 + s4)
+    r = 1.5 - 0.5 * (c4 * c4 + s4 * s4)
+    return Pose(x, y, p.th + dt * w, c4 * r, s4 * r)
 
 
 def rk4_leader(p: Pose, leader: Leader, t, dt) -> Pose:

@@ -261,11 +261,13 @@ def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, r
     g = go.astype(t_k.dtype)
     mb, mf, ml, mo, mocc = margins
     marg = jnp.stack([ml, mo, mocc, mb, mf])                 # MIN_KEYS order
-    ae = jnp.abs(e) * g
+    # Mask with where, not "* g": at an event instant e or a margin may be huge or
+    # inf (e.g. behind the camera), and inf * 0 = nan would poison the integrals.
+    ae = jnp.where(go, jnp.abs(e), 0.0)
     du = (u_app - st.u_prev) / T
     scales = jnp.asarray(PENALTY_SCALES, t_k.dtype)
-    pen_m = jnp.stack([mb, mf, ml, mo])                      # PENALTY_SCALES order
-    pen = jnp.exp(-jnp.minimum(pen_m, 50.0 * scales) / scales) * g
+    pen_m = jnp.where(go, jnp.stack([mb, mf, ml, mo]), 50.0 * scales)   # PENALTY_SCALES order
+    pen = jnp.where(go, jnp.exp(-jnp.minimum(pen_m, 50.0 * scales) / scales), 0.0)
     incr = jnp.concatenate([ae * ae, ae, t_k * ae, g * jnp.stack([jnp.sum(u_app * u_app), jnp.sum(du * du)]), pen])
     band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
     run = Running(

@@ -76,3 +76,14 @@ def test_status_code_is_produced_and_batch_unaffected(name):
     for leaf in jax.tree_util.tree_leaves(batch.metrics):
         a = np.asarray(leaf, np.float64)
         assert not np.any(np.isnan(a))
+
+
+@pytest.mark.parametrize("name", ["behind", "fov", "nonfinite"])
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_running_integrals_stay_finite_at_events(name, dtype):
+    """At an event instant e or a margin may be huge (behind the camera, float32
+    overflow): the masked integrals must not turn into inf * 0 = nan."""
+    sc, cfg, ctl, _ = CASES[name]
+    res = fj.simulate(sc, cfg.replace(dtype=dtype, record_every=0), ctl or fj.FTIBVSC())
+    assert res.status_name == name
+    assert np.all(np.isfinite(res.metrics.ints)) and np.all(np.isfinite(res.metrics.peaks))

@@ -1,0 +1,143 @@
+"""Gradient memory/time benchmark over a long horizon (issue 4; DESIGN 7).
+
+A gradient of a tracking cost with respect to the gains over K control instants
+for B scenarios (Case I, float64, dt = T_c = 1e-2 s, metrics-only rollout),
+with a plain scan and with the checkpointed scan (``SimConfig.checkpoint``:
+each block of 100 instants is rematerialised in the backward pass). ``fwdmode4`` is forward-mode
+differentiation (jacfwd) with respect to the 4 entries of K1, K2 only. Every
+variant runs in its own subprocess so its peak RSS (``ru_maxrss`` of the child)
+is its own; the table prints compile time, run time (best of ``--repeat``) and
+peak RSS, and the ratio of each gradient's run time to the forward's.
+
+    PYTHONPATH=. python3 benchmarks/bench_grad_memory.py            # T=20000, B=256
+    PYTHONPATH=. python3 benchmarks/bench_grad_memory.py --steps 2000 --batch 32 --variants fwd,ckpt
+
+The plain variant needs ~10 GB at the default size: never run it in tests.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+VARIANTS = ("fwd", "ckpt", "plain", "fwdmode4")
+
+
+def child(variant: str, steps: int, batch: int, repeat: int) -> dict:
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import ftibvs_jax as fj
+
+    sc, cfg, _ = fj.load("case1")
+    cfg = cfg.replace(duration=steps * cfg.control_period, record_every=0,
+                      checkpoint=(variant == "ckpt"))
+    assert cfg.n_control == steps
+    B = batch
+    sc_b = fj.stack([sc] * B)
+    # spread the initial follower poses a little so the batch is not one scenario
+    import numpy as np
+    rng = np.random.default_rng(0)
+    f0 = np.asarray(sc_b.robots.follower0).copy()
+    f0[:, 1] += rng.uniform(-0.3, 0.3, B)
+    sc_b = sc_b.replace(robots=sc_b.robots.replace(follower0=f0))
+
+    def loss(gains, sc_b):
+        g = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), gains)
+        st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(sc_b.replace(gains=g))
+        return jnp.mean(run.get("ise_m") / 100.0 + run.get("ise_n"))
+
+    if variant == "fwd":
+        fn = jax.jit(loss)
+    elif variant == "fwdmode4":
+        # forward mode (jacfwd) over the 4 entries of K1, K2: no residuals, memory ~ forward
+        def loss4(k, sc_b, gains):
+            return loss(gains.replace(K1=k[:2], K2=k[2:]), sc_b)
+        jf = jax.jacfwd(loss4)
+        g_all = jax.tree_util.tree_map(jnp.asarray, sc.gains)
+        fn = jax.jit(lambda gains, sc_b: (loss(gains, sc_b), jf(jnp.concatenate([gains.K1, gains.K2]), sc_b, gains)))
+    else:
+        fn = jax.jit(jax.value_and_grad(loss))
+    gains = jax.tree_util.tree_map(jnp.asarray, sc.gains)
+    t0 = time.perf_counter()
+    compiled = fn.lower(gains, sc_b).compile()
+    t_compile = time.perf_counter() - t0
+    rss_compiled = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    try:  # XLA's own account of the buffers the program needs (temporaries + in/out)
+        ma = compiled.memory_analysis()
+        xla_mb = (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) / 2 ** 20
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        xla_mb = float("nan")
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(gains, sc_b))
+    t_first = time.perf_counter() - t0 + t_compile
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(gains, sc_b))
+        times.append(time.perf_counter() - t0)
+    val = out if variant == "fwd" else out[0]
+    gnorm = None if variant == "fwd" else float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(out[1]))))
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"variant": variant, "steps": steps, "batch": B, "first_s": t_first,
+            "compile_s": t_compile, "run_s": min(times), "rss_mb": rss_mb,
+            "rss_after_compile_mb": rss_compiled, "xla_buffers_mb": xla_mb, "loss": float(val), "grad_norm": gnorm}
+
+
+def run_variant(variant, steps, batch, repeat) -> dict:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    env = dict(os.environ)
+    env.setdefault("PYTHONPATH", os.getcwd())
+    p = subprocess.run([sys.executable, __file__, "--child", variant, "--steps", str(steps),
+                        "--batch", str(batch), "--repeat", str(repeat)],
+                       capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        return {"variant": variant, "error": p.stderr.strip().splitlines()[-1:] or [f"rc {p.returncode}"]}
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    res["rss_children_mb"] = after / 1024.0 if after > before else None
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=20000, help="control instants K (dt = 1e-2 s)")
+    ap.add_argument("--batch", type=int, default=256, help="scenarios B")
+    ap.add_argument("--repeat", type=int, default=2, help="timed runs after the first (best kept)")
+    ap.add_argument("--variants", default="fwd,ckpt,plain,fwdmode4", help=f"comma list of {VARIANTS}")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    a = ap.parse_args(argv)
+    if a.child:
+        print(json.dumps(child(a.child, a.steps, a.batch, a.repeat)))
+        return 0
+    rows = []
+    for v in a.variants.split(","):
+        if v not in VARIANTS:
+            raise ValueError(f"unknown variant {v!r}; allowed: {VARIANTS}")
+        r = run_variant(v, a.steps, a.batch, a.repeat)
+        rows.append(r)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+    fwd = next((r for r in rows if r.get("variant") == "fwd" and "run_s" in r), None)
+    print(f"\nGradient over K = {a.steps} instants, B = {a.batch} scenarios (Case I, float64, metrics-only)")
+    print(f"{'variant':<8} {'compile (s)':>12} {'run (s)':>9} {'x fwd':>6} {'peak RSS (MB)':>14} "
+          f"{'RSS after compile':>18} {'XLA buffers (MB)':>17}")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['variant']:<8} failed: {r['error']}")
+            continue
+        ratio = r["run_s"] / fwd["run_s"] if fwd else float("nan")
+        print(f"{r['variant']:<8} {r['compile_s']:>12.2f} {r['run_s']:>9.2f} {ratio:>6.2f} {r['rss_mb']:>14.0f} "
+              f"{r['rss_after_compile_mb']:>18.0f} {r['xla_buffers_mb']:>17.1f}")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""Evaluation of tuned gains against the paper's: tables and figures.
+
+``evaluate(prob, thetas)`` runs every labelled z (e.g. {"paper": theta0, "gradient": ...,
+"cma-es": ...}) on the held-out set, the training set and the paper's scenarios (at
+their own horizon) and returns {set: {label: row}} where a row holds the objective's
+cost (same weights and normalisers as training), the failure rate and the sweeps'
+metrics (means over scenarios; margins as minima over scenarios).
+``write_figures`` draws the loss curves (cost against counted rollouts) and the
+before/after trajectories and errors of a paper scenario (matplotlib, Agg, imported
+lazily).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ftibvs_jax as fj
+from ftibvs_jax.sim import INT_KEYS
+
+from .objective import Objective, loss_fn
+
+COLUMNS = ("cost", "fail_rate", "n", "rms_m", "rms_n", "itae_m", "itae_n", "settle_m", "settle_n",
+           "final_abs_m", "final_abs_n", "effort", "peak_v", "peak_omega", "min_clear_leader",
+           "min_clear_obstacle", "min_boundary_margin", "min_fov_margin")
+
+
+def summary_row(info, cfg: fj.SimConfig) -> dict:
+    """One table row from a loss info dict (NumPy)."""
+    g = lambda k: np.asarray(info[k], np.float64)
+    st = np.asarray(info["status"])
+    n_ok = np.maximum(g("n_ok"), 1.0)
+    ints, mins = g("ints"), g("mins")
+    T = n_ok * cfg.control_period
+    rms = np.sqrt(ints[:, [INT_KEYS.index("ise_m"), INT_KEYS.index("ise_n")]] / T[:, None])
+    fmin = lambda v: float(np.min(v)) if v.size else math.nan
+    return {"cost": float(np.mean(g("cost"))), "fail_rate": float(np.mean(st != 0)), "n": int(st.size),
+            "failures": {fj.STATUS_NAMES[s]: int(np.sum(st == s)) for s in np.unique(st) if s != 0},
+            "rms_m": float(np.mean(rms[:, 0])), "rms_n": float(np.mean(rms[:, 1])),
+            "itae_m": float(np.mean(ints[:, INT_KEYS.index("itae_m")])),
+            "itae_n": float(np.mean(ints[:, INT_KEYS.index("itae_n")])),
+            "settle_m": float(np.mean(g("settle")[:, 0])), "settle_n": float(np.mean(g("settle")[:, 1])),
+            "final_abs_m": float(np.mean(np.abs(g("final_error")[:, 0]))),
+            "final_abs_n": float(np.mean(np.abs(g("final_error")[:, 1]))),
+            "effort": float(np.mean(ints[:, INT_KEYS.index("effort")])),
+            "peak_v": float(np.max(g("peaks")[:, 0])), "peak_omega": float(np.max(g("peaks")[:, 1])),
+            "min_clear_leader": fmin(mins[:, 0]), "min_clear_obstacle": fmin(mins[:, 1]),
+            "min_boundary_margin": fmin(mins[:, 3]), "min_fov_margin": fmin(mins[:, 4])}
+
+
+def _paper_sets(prob):
+    names = prob.config.raw.get("paper", {}).get("scenarios", [])
+    sim = dict(prob.config.raw.get("paper", {}).get("sim", {}))
+    out = []
+    for nm in names:
+        sc, cfg, _ = fj.load(nm)
+        cfg = cfg.replace(**sim).replace(record_every=0, checkpoint=False, smooth_sig=prob.obj.cfg.smooth_sig)
+        out.append((Path(str(nm)).stem, sc, cfg))
+    return out
+
+
+def evaluate(prob, thetas: dict) -> dict:
+    """{set name: {label: row}} for the held-out, training and paper scenario sets."""
+    res = {}
+    sets = [("heldout", "heldout")] if prob.heldout is not None else []
+    sets.append(("train", "train"))
+    for name, which in sets:
+        res[name] = {}
+        for label, th in thetas.items():
+            _, info = prob.loss(th, which)
+            res[name][label] = summary_row(jax.device_get(info), prob.obj.cfg)
+    for nm, sc, cfg in _paper_sets(prob):
+        obj = Objective(cfg, prob.obj.spec, prob.obj.weights, prob.obj.controller)
+        dtype = jnp.dtype(cfg.dtype)
+        batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype)[None], sc)
+        gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc.gains)
+        res[f"paper:{nm}"] = {}
+        for label, th in thetas.items():
+            _, info = loss_fn(obj)(jnp.asarray(th, dtype), gains, batch, jnp.asarray(prob.scales, dtype),
+                                   jnp.zeros((1, 2), jnp.uint32))
+            res[f"paper:{nm}"][label] = summary_row(jax.device_get(info), cfg)
+    return res
+
+
+def format_tables(res: dict) -> str:
+    """Markdown tables (one per scenario set) of ``evaluate``'s result."""
+    cols = ("cost", "fail_rate", "rms_m", "rms_n", "itae_m", "itae_n", "settle_m", "settle_n", "effort",
+            "peak_v", "min_clear_leader", "min_clear_obstacle", "min_boundary_margin")
+    lines = []
+    for name, rows in res.items():
+        n = next(iter(rows.values()))["n"]
+        lines.append(f"\n**{name}** ({n} scenario{'s' if n > 1 else ''})\n")
+        lines.append("| gains | " + " | ".join(cols) + " | failures |")
+        lines.append("|---" * (len(cols) + 2) + "|")
+        for label, r in rows.items():
+            cells = []
+            for c in cols:
+                v = r[c]
+                cells.append("inf" if v == math.inf else f"{v:.4g}")
+            fails = ", ".join(f"{k} {v}" for k, v in r["failures"].items()) or "-"
+            lines.append(f"| {label} | " + " | ".join(cells) + f" | {fails} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hist: dict | None = None) -> list:
+    """loss.png (cost vs counted rollouts), trajectories_<paper>.png and errors_<paper>.png."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    files = []
+    if grad_hist is not None or cma_hist is not None:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        if grad_hist is not None and len(grad_hist["loss"]):
+            ax.plot(grad_hist["rollouts"], grad_hist["loss"], "-o", ms=3, label="gradient (Adam): loss at iterate")
+        if cma_hist is not None and len(cma_hist["best"]):
+            ax.plot(cma_hist["rollouts"], cma_hist["best"], "-", label="CMA-ES: best so far")
+            ax.plot(cma_hist["rollouts"], cma_hist["mean"], ":", alpha=0.6, label="CMA-ES: generation mean")
+        ax.set_xscale("log")
+        ax.set_xlabel("rollouts (a gradient step counted as fwd+bwd wall-time ratio x B)")
+        ax.set_ylabel("training loss")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "loss.png", dpi=120)
+        plt.close(fig)
+        files.append(out / "loss.png")
+    for nm, sc, cfg in _paper_sets(prob):
+        cfg = cfg.replace(record_every=max(1, int(round(0.05 / cfg.control_period))))
+        recs = {}
+        for label, th in thetas.items():
+            g = prob.obj.spec.gains_of(jnp.asarray(th), jax.tree_util.tree_map(jnp.asarray, sc.gains))
+            r = fj.simulate(sc.replace(gains=jax.device_get(g)), cfg, prob.obj.controller)
+            recs[label] = r
+        fig, ax = plt.subplots(figsize=(6, 5))
+        first = next(iter(recs.values()))
+        ax.plot(first.record["leader"][:, 0], first.record["leader"][:, 1], "k-", lw=1, label="leader")
+        for label, r in recs.items():
+            ax.plot(r.record["follower"][:, 0], r.record["follower"][:, 1], "-", label=f"follower ({label}, {r.status_name})")
+        for c, rad in zip(np.asarray(sc.obstacles.centers), np.asarray(sc.obstacles.radii)):
+            ax.add_patch(plt.Circle(c, rad, color="gray", alpha=0.5))
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"trajectories_{nm}.png", dpi=120)
+        plt.close(fig)
+        fig, axs = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        for label, r in recs.items():
+            t, e, b = r.record["t"], r.record["error"], r.record["beta"]
+            for k, ax in enumerate(axs):
+                line, = ax.plot(t, e[:, k], label=label)
+                ax.plot(t, b[:, 2 * k], "--", color=line.get_color(), lw=0.8)
+                ax.plot(t, b[:, 2 * k + 1], "--", color=line.get_color(), lw=0.8)
+        axs[0].set_ylabel("e_m (px)")
+        axs[1].set_ylabel("e_n (px)")
+        axs[1].set_xlabel("t (s)")
+        axs[0].legend(fontsize=8)
+        axs[0].set_title(f"{nm}: errors (solid) and boundaries beta (dashed)")
+        fig.tight_layout()
+        fig.savefig(out / f"errors_{nm}.png", dpi=120)
+        plt.close(fig)
+        files += [out / f"trajectories_{nm}.png", out / f"errors_{nm}.png"]
+    return files

@@ -121,6 +121,7 @@ def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hi
             ax.plot(cma_hist["rollouts"], cma_hist["best"], "-", label="CMA-ES: best so far")
             ax.plot(cma_hist["rollouts"], cma_hist["mean"], ":", alpha=0.6, label="CMA-ES: generation mean")
         ax.set_xscale("log")
+        ax.set_yscale("log")  # CMA-ES generation means spike by orders of magnitude
         ax.set_xlabel("rollouts (a gradient step counted as fwd+bwd wall-time ratio x B)")
         ax.set_ylabel("training loss")
         ax.legend()

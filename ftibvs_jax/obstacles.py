@@ -78,26 +78,38 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window") -
     -delta_s1 < lam < 1 + delta_s2; "strict": 0 < lam < 1. The candidate with the
     least d_j is selected; with none, f_j = 0 and T_j = 0 (never 0 * inf).
     """
+    N = li.d.shape[-1]
+
     def side(is_side, d1, d2):
         if selection == "window":
             cand = (li.lam > -d1) & (li.lam < 1.0 + d2)
         else:
             cand = (li.lam > 0.0) & (li.lam < 1.0)
         cand = cand & is_side
-        idx = jnp.argmin(jnp.where(cand, li.d, jnp.inf))
-        any_ = jnp.any(cand)
-        lam = li.lam[idx]
-        f = smooth_step(lam, -d1, d1) - smooth_step(lam, 1.0, d2)
-        f = jnp.where(any_, f, 0.0)
-        return f, idx, jnp.where(any_, idx, -1)
+        # argmin of d over the candidates, unrolled over the (static, small) obstacle
+        # axis: strict "<" keeps the lowest index on ties. Reductions over that short
+        # axis each cost a separate kernel on CPU; this chain fuses with its neighbours.
+        best = {"d": jnp.asarray(jnp.inf, li.d.dtype)}
+        idx, any_ = jnp.asarray(-1, jnp.int32), jnp.asarray(False)
+        keys = ("lam", "d", "r_jf", "lateral", "radius")
+        for k in keys[:1] + keys[2:]:
+            best[k] = jnp.zeros((), li.d.dtype)
+        for j in range(N):
+            better = cand[j] & (li.d[j] < best["d"])
+            for k in keys:
+                best[k] = jnp.where(better, getattr(li, k)[j], best[k])
+            idx = jnp.where(better, j, idx)
+            any_ = any_ | cand[j]
+        f = smooth_step(best["lam"], -d1, d1) - smooth_step(best["lam"], 1.0, d2)
+        return jnp.where(any_, f, 0.0), best, idx
 
-    f1, i1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
-    f2, i2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
+    f1, b1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
+    f2, b2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
     # (23) r_j = r_jf - r_f; rho_1 = (C(P_f)+r_f) - (C(c1)-r_O1); rho_2 = (C(c2)+r_O2) - (C(P_f)-r_f).
-    rho1 = r_f + li.radius[i1] - li.lateral[i1]
-    rho2 = li.lateral[i2] + li.radius[i2] + r_f
-    T1 = _term(f1, kappa_p, rho1, li.d[i1], li.r_jf[i1] - r_f)
-    T2 = _term(f2, kappa_p, rho2, li.d[i2], li.r_jf[i2] - r_f)
+    rho1 = r_f + b1["radius"] - b1["lateral"]
+    rho2 = b2["lateral"] + b2["radius"] + r_f
+    T1 = _term(f1, kappa_p, rho1, b1["d"], b1["r_jf"] - r_f)
+    T2 = _term(f2, kappa_p, rho2, b2["d"], b2["r_jf"] - r_f)
     f12 = smooth_step(f1 - f2, 0.0, bd.delta_d) + smooth_step(f2 - f1, 0.0, bd.delta_d)
     return Activation(f1=f1, f2=f2, f12=f12, T1=T1, T2=T2, rho1=rho1, rho2=rho2,
                       idx1=idx1, idx2=idx2)

@@ -144,9 +144,11 @@ def _margins(tr: Truth, beta, sc: Scenario):
                      jnp.minimum(tr.n - bd.n_min, bd.n_max - tr.n))
     ml = tr.d_lf - rb.r_l - rb.r_f
     if tr.lidar is not None:
-        mo = jnp.min(tr.lidar.r_jf) - rb.r_f
-        between = (tr.lidar.lam > 0) & (tr.lidar.lam < 1)
-        mocc = jnp.min(jnp.where(between, tr.lidar.d, jnp.inf))
+        li = tr.lidar
+        mo = mocc = big
+        for j in range(li.d.shape[-1]):  # unrolled: see obstacles.activate
+            mo = jnp.minimum(mo, li.r_jf[j] - rb.r_f)
+            mocc = jnp.minimum(mocc, jnp.where((li.lam[j] > 0) & (li.lam[j] < 1), li.d[j], jnp.inf))
     else:
         mo = mocc = big
     return mb, mf, ml, mo, mocc
@@ -192,11 +194,22 @@ def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=
         queue=jnp.zeros((cfg.delay, 2), dt), key=jnp.asarray(key, jnp.uint32))
 
 
-def init_running(dtype) -> Running:
-    z2 = jnp.zeros((2,), dtype)
-    return Running(mins=jnp.full((len(MIN_KEYS),), jnp.inf, dtype),
-                   ints=jnp.zeros((len(INT_KEYS),), dtype), peaks=z2, settle=z2,
-                   final_error=z2, n_ok=jnp.asarray(0, jnp.int32))
+def init_running(dtype) -> dict:
+    """The scan's running-metric carry: separate [] / [2] arrays (a [B, 12] carry with a
+    short minor axis costs far more per step on CPU); ``to_running`` stacks them."""
+    z = jnp.zeros((), dtype)
+    run = {f"min_{k}": jnp.asarray(jnp.inf, dtype) for k in MIN_KEYS}
+    run.update({k: z for k in INT_KEYS})
+    run.update(peak_v=z, peak_w=z, settle_m=z, settle_n=z, final_m=z, final_n=z,
+               n_ok=jnp.asarray(0, jnp.int32))
+    return run
+
+
+def to_running(run: dict) -> Running:
+    st = lambda ks: jnp.stack([run[k] for k in ks], axis=-1)
+    return Running(mins=st([f"min_{k}" for k in MIN_KEYS]), ints=st(INT_KEYS),
+                   peaks=st(["peak_v", "peak_w"]), settle=st(["settle_m", "settle_n"]),
+                   final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"])
 
 
 def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, ref):
@@ -256,25 +269,30 @@ def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, r
         key=new_key)
 
     # Running metrics over ok instants (the record of an event instant is excluded).
-    bd = sc.boundary
-    e = jnp.stack([tr.m - bd.m_d, tr.n - bd.n_d])
-    g = go.astype(t_k.dtype)
-    mb, mf, ml, mo, mocc = margins
-    marg = jnp.stack([ml, mo, mocc, mb, mf])                 # MIN_KEYS order
     # Mask with where, not "* g": at an event instant e or a margin may be huge or
     # inf (e.g. behind the camera), and inf * 0 = nan would poison the integrals.
-    ae = jnp.where(go, jnp.abs(e), 0.0)
-    du = (u_app - st.u_prev) / T
-    scales = jnp.asarray(PENALTY_SCALES, t_k.dtype)
-    pen_m = jnp.where(go, jnp.stack([mb, mf, ml, mo]), 50.0 * scales)   # PENALTY_SCALES order
-    pen = jnp.where(go, jnp.exp(-jnp.minimum(pen_m, 50.0 * scales) / scales), 0.0)
-    incr = jnp.concatenate([ae * ae, ae, t_k * ae, g * jnp.stack([jnp.sum(u_app * u_app), jnp.sum(du * du)]), pen])
-    band = jnp.stack([bd.beta_inf_m, bd.beta_inf_n])
-    run = Running(
-        mins=jnp.where(go, jnp.minimum(run.mins, marg), run.mins), ints=run.ints + T * incr,
-        peaks=jnp.maximum(run.peaks, g * jnp.abs(u_app)),
-        settle=jnp.where(go & (ae > band), t_k + T, run.settle),
-        final_error=jnp.where(go, e, run.final_error), n_ok=run.n_ok + go.astype(jnp.int32))
+    bd = sc.boundary
+    e_m, e_n = tr.m - bd.m_d, tr.n - bd.n_d
+    mb, mf, ml, mo, mocc = margins
+    am, an = jnp.where(go, jnp.abs(e_m), 0.0), jnp.where(go, jnp.abs(e_n), 0.0)
+    dv, dw = (u_app[0] - st.u_prev[0]) / T, (u_app[1] - st.u_prev[1]) / T
+    gz = lambda x: jnp.where(go, x, 0.0)
+    incr = {"ise_m": am * am, "ise_n": an * an, "iae_m": am, "iae_n": an, "itae_m": t_k * am,
+            "itae_n": t_k * an, "effort": gz(u_app[0] ** 2 + u_app[1] ** 2), "rate": gz(dv * dv + dw * dw)}
+    for key, m_, s_ in zip(("pen_boundary", "pen_fov", "pen_leader", "pen_obstacle"), (mb, mf, ml, mo), PENALTY_SCALES):
+        incr[key] = gz(jnp.exp(-jnp.minimum(jnp.where(go, m_, 50.0 * s_), 50.0 * s_) / s_))
+    new_run = {k: run[k] + T * v for k, v in incr.items()}
+    for key, m_ in zip(MIN_KEYS, (ml, mo, mocc, mb, mf)):
+        new_run[f"min_{key}"] = jnp.where(go, jnp.minimum(run[f"min_{key}"], m_), run[f"min_{key}"])
+    new_run["peak_v"] = jnp.maximum(run["peak_v"], gz(jnp.abs(u_app[0])))
+    new_run["peak_w"] = jnp.maximum(run["peak_w"], gz(jnp.abs(u_app[1])))
+    new_run["settle_m"] = jnp.where(go & (am > bd.beta_inf_m), t_k + T, run["settle_m"])
+    new_run["settle_n"] = jnp.where(go & (an > bd.beta_inf_n), t_k + T, run["settle_n"])
+    new_run["final_m"] = jnp.where(go, e_m, run["final_m"])
+    new_run["final_n"] = jnp.where(go, e_n, run["final_n"])
+    new_run["n_ok"] = run["n_ok"] + go.astype(jnp.int32)
+    run = new_run
+    e = jnp.stack([e_m, e_n])
 
     rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
            "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
@@ -336,7 +354,7 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     if cfg.checkpoint:
         block = jax.checkpoint(block)
     (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), None, length=n_blocks)
-    return st, run, recs
+    return st, to_running(run), recs
 
 
 _PROGRESS = {"t0": None, "last": 0.0}

@@ -48,7 +48,6 @@ import dataclasses
 import functools
 import math
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -232,10 +231,7 @@ def load_config(path_or_dict, overrides: dict | None = None) -> Problem:
         p = Path(path_or_dict)
         if not p.exists():
             raise ValueError(f"no falsification config {str(p)!r}")
-        try:
-            d = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{p}: not valid TOML: {exc}") from None
+        d = fj.scenarios.read_toml(p)
         root = p.parent
     for k, v in (overrides or {}).items():
         sec, _, key = k.partition(".")

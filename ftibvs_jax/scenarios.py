@@ -35,6 +35,16 @@ def parse(d: dict) -> tuple[Scenario, SimConfig, dict]:
     return scenario_from_dict(d), cfg, meta
 
 
+def read_toml(path: str | Path) -> dict:
+    """Parse a TOML file; a syntax error is a ValueError naming the file (shared by the
+    scenario, sweep, tuning and falsification loaders)."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+
+
 def load(name_or_path: str | Path) -> tuple[Scenario, SimConfig, dict]:
     """Load a shipped scenario by name ("case1", "case2", "experiment") or a TOML file."""
     p = Path(name_or_path)
@@ -43,11 +53,7 @@ def load(name_or_path: str | Path) -> tuple[Scenario, SimConfig, dict]:
     elif not p.exists():
         raise ValueError(f"no scenario {str(name_or_path)!r}: not a shipped name ({', '.join(NAMES)}) "
                          f"and no such file")
-    try:
-        with open(p, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{p}: not valid TOML: {exc}") from exc
+    doc = read_toml(p)
     try:
         return parse(doc)
     except ValueError as exc:

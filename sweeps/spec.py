@@ -40,7 +40,6 @@ import itertools
 import json
 import math
 import re
-import tomllib
 import zlib
 from pathlib import Path
 from typing import Any
@@ -505,11 +504,7 @@ def load_spec(path_or_dict) -> SweepSpec:
                 p, source = shipped, str(shipped)
             else:
                 raise ValueError(f"no sweep spec {source!r} (not a file nor a shipped spec in sweeps/specs)")
-        try:
-            with open(p, "rb") as fh:
-                d = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{p}: not valid TOML: {exc}") from None
+        d = fj.scenarios.read_toml(p)
     try:
         return _parse_spec(d, source)
     except ValueError as exc:

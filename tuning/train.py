@@ -20,7 +20,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import jax
@@ -101,10 +100,7 @@ def load_config(path_or_dict) -> TuneConfig:
                                  f"config in tuning/configs)")
             p = shipped
         source = str(p.resolve())
-        try:
-            raw = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{p}: not valid TOML: {exc}") from None
+        raw = fj.scenarios.read_toml(p)
     try:
         cfg = _check(raw, source)
     except ValueError as exc:

@@ -331,6 +331,9 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     _check_dtype(cfg)
     dtype = jnp.dtype(cfg.dtype)
     sc = _cast(sc, dtype)
+    # a controller's own float parameters follow the simulation dtype too
+    controller = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, controller)
     st0 = init_state(sc, cfg, controller, key)
     obs0, _ = _sense(st0, sc, cfg.replace(noise=False), None)
     ref = (obs0, st0.ctrl)

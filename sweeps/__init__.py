@@ -6,6 +6,7 @@ table), ``summarize``/``format_summary``, ``read_table``; CLI ``ftibvs-sweep SPE
 devices, sharding, chunking and resume.
 """
 from .spec import SweepSpec, Sweep, build_sweep, check_batch, load_spec, sample_vary
+from .export import export_scenarios
 from .store import read_table
 from .summary import format_summary, summarize, wilson
 
@@ -16,5 +17,11 @@ def run_sweep(spec, out_dir, chunk_size=None, progress=True, **kw):
     return _run(spec, out_dir, chunk_size=chunk_size, progress=progress, **kw)
 
 
-__all__ = ["SweepSpec", "Sweep", "build_sweep", "check_batch", "load_spec", "sample_vary",
+def compare_controllers(spec, out_dir, names=None, **kw):
+    """See ``sweeps.runner.compare_controllers`` (imported lazily)."""
+    from .runner import compare_controllers as _cmp
+    return _cmp(spec, out_dir, names, **kw)
+
+
+__all__ = ["compare_controllers", "export_scenarios", "SweepSpec", "Sweep", "build_sweep", "check_batch", "load_spec", "sample_vary",
            "run_sweep", "read_table", "summarize", "format_summary", "wilson"]

@@ -26,6 +26,12 @@ def main(argv=None) -> int:
     ap.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
     ap.add_argument("--num-processes", type=int, default=None)
     ap.add_argument("--process-id", type=int, default=None)
+    ap.add_argument("--export-failures", dest="export_failures", type=int, default=0, metavar="K",
+                    help="after the run, write the first K failed scenarios to OUT/failures/*.toml "
+                         "(replay or animate them with ftibvs simulate / ftibvs animate)")
+    ap.add_argument("--controllers", default=None,
+                    help="comma-separated controller names to compare (one sub-sweep each in OUT/<name>); "
+                         "default: the spec's `controllers` list, if any")
     a = ap.parse_args(argv)
     import jax
     if a.devices:
@@ -34,10 +40,21 @@ def main(argv=None) -> int:
         jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
                                    process_id=a.process_id)
     jax.config.update("jax_enable_x64", True)
-    from .runner import run_sweep
+    from .runner import compare_controllers, run_sweep
+    from .spec import load_spec
     try:
-        run_sweep(a.spec, a.out, chunk_size=a.chunk_size, progress=not a.no_progress, n=a.n,
-                  plots=not a.no_plots)
+        spec = load_spec(a.spec)
+        names = a.controllers.split(",") if a.controllers else spec.controllers
+        kw = dict(chunk_size=a.chunk_size, progress=not a.no_progress, n=a.n, plots=not a.no_plots)
+        if names:
+            compare_controllers(spec, a.out, names, **kw)
+        else:
+            table = run_sweep(spec, a.out, **kw)
+            if a.export_failures:
+                from .export import export_scenarios
+                paths = export_scenarios(spec, f"{a.out}/failures", table=table, max_failures=a.export_failures,
+                                         n=a.n)
+                print("\n".join(["exported:"] + paths))
     except ValueError as exc:
         print(f"ftibvs-sweep: error: {exc}", file=sys.stderr)
         return 2

@@ -61,7 +61,8 @@ def chunk_function(cfg: fj.SimConfig, controller, mesh: Mesh):
     (scenarios [B], keys [B, 2]) -> dict of [B, ...] arrays (status, event_time, mins,
     ints, peaks, settle, final_error, n_ok). Compiled once per (cfg, controller, mesh).
     """
-    ck = (cfg, controller, tuple(d.id for d in mesh.devices.flat))
+    # repr, not the object: a controller with array parameters (e.g. ClassicalIBVS) is unhashable
+    ck = (cfg, repr(controller), tuple(d.id for d in mesh.devices.flat))
     fn = _FNS.get(ck)
     if fn is None:
         shard = NamedSharding(mesh, PartitionSpec("batch"))
@@ -304,3 +305,36 @@ def assemble(sweep: Sweep, out: Path, plan: list, h: str) -> dict:
         if k not in ("control.period", "control.delay"):
             table[k] = v
     return table
+
+
+def compare_controllers(spec, out_dir, names=None, **kw) -> dict:
+    """Run the same sweep once per controller (the spec's ``controllers`` list, or
+    ``names``) into ``out_dir/<name>`` (each resumable) and return
+    {name: (success rate, Wilson 95% low, high, failure counts by cause)}; also writes
+    ``out_dir/controllers.md``."""
+    import dataclasses
+
+    from .spec import SweepSpec, load_spec
+    from .summary import wilson
+    spec = spec if isinstance(spec, SweepSpec) else load_spec(spec)
+    names = list(names or spec.controllers)
+    if not names:
+        raise ValueError("no controllers to compare: give names or a `controllers = [...]` list in the spec")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, res = [], {}
+    for name in names:
+        sub = dataclasses.replace(spec, controller={"name": name}, controllers=[], name=f"{spec.name}:{name}")
+        table = run_sweep(sub, out / name, **kw)
+        st = np.asarray(table["status"])
+        ok = int(np.sum(st == 0))
+        lo, hi = wilson(ok, st.size)
+        causes = {fj.STATUS_NAMES[c]: int(np.sum(st == c)) for c in sorted(set(st.tolist())) if c != 0}
+        res[name] = (ok / st.size, lo, hi, causes)
+        rows.append(f"| {name} | {ok}/{st.size} | {ok / st.size:.3f} ({lo:.3f}-{hi:.3f}) | "
+                    + (", ".join(f"{k} {v}" for k, v in causes.items()) or "-") + " |")
+    md = ("| controller | ok | success rate (Wilson 95%) | failures |\n|---|---|---|---|\n"
+          + "\n".join(rows) + "\n")
+    (out / "controllers.md").write_text(md)
+    print(md)
+    return res

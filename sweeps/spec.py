@@ -357,7 +357,9 @@ TOP_KEYS = {
     "on_invalid": '"resample" (default), "keep" or "error" for sampled scenarios that break the checks',
     "max_attempts": "resampling rounds before giving up (default 100)",
     "sim": "SimConfig overrides (record_every is forced to 0)",
-    "controller": "FTIBVSC options (freeze_h, no_observer, no_obstacles, linear)",
+    "controller": "name = a shipped controller (ftibvs_jax.baselines: ftibvsc, no_adaptation, no_observer, "
+                  "no_obstacles, linear, ibvs), or FTIBVSC options (freeze_h, no_observer, no_obstacles, linear)",
+    "controllers": "list of controller names compared by sweeps.compare_controllers (one sub-sweep each)",
     "vary": "{path: distribution} over scenario leaves",
     "calibration": "camera calibration error: focal, a_m, a_n (relative), m0, n0 (px), target",
     "noise": "sensor noise std devs: pixel (px), theta_lf (rad), lidar (m)",
@@ -416,6 +418,7 @@ class SweepSpec:
     max_attempts: int = 100
     sim: dict = dataclasses.field(default_factory=dict)
     controller: dict = dataclasses.field(default_factory=dict)
+    controllers: list = dataclasses.field(default_factory=list)
     vary: dict = dataclasses.field(default_factory=dict)
     calibration: dict | None = None
     noise: dict | None = None
@@ -447,10 +450,17 @@ class SweepSpec:
         return sc, cfg, meta
 
     def make_controller(self):
+        from ftibvs_jax import baselines
+        opts = dict(self.controller)
+        if "name" in opts:
+            name = opts.pop("name")
+            if opts:
+                raise ValueError(f"[controller]: give either name or FTIBVSC options, not both ({sorted(opts)})")
+            return baselines.get(name)
         try:
-            return fj.FTIBVSC(**self.controller)
+            return fj.FTIBVSC(**opts)
         except TypeError as exc:
-            raise ValueError(f"[controller]: {exc}; allowed: freeze_h, no_observer, no_obstacles, linear") from None
+            raise ValueError(f"[controller]: {exc}; allowed: name, freeze_h, no_observer, no_obstacles, linear") from None
 
     def canonical(self) -> dict:
         """Everything that determines the results (not chunk_size, not the file name)."""
@@ -527,10 +537,15 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field"):
         if k in kw and not isinstance(kw[k], dict):
             raise ValueError(f"[{k}] must be a table, got {kw[k]!r}")
+    if not isinstance(kw.get("controllers", []), list):
+        raise ValueError(f"controllers must be a list of controller names, got {kw['controllers']!r}")
     spec = SweepSpec(source=source, **kw)
     # eager checks of everything against the base scenario
     sc, cfg, _ = spec.load_base()
     spec.make_controller()
+    from ftibvs_jax import baselines
+    for name in spec.controllers:
+        baselines.get(name)
     if "record_every" in spec.sim and spec.sim["record_every"] != 0:
         raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
     for p, t in spec.vary.items():

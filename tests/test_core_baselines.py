@@ -125,3 +125,8 @@ def test_every_controller_runs_under_jit_vmap_grad(name):
 def test_unknown_controller_name():
     with pytest.raises(ValueError, match="unknown controller 'sngc'"):
         baselines.get("sngc")
+
+
+def test_controller_parameters_follow_the_simulation_dtype():
+    res = fj.simulate(SC, CFG.replace(dtype="float32", duration=1.0), baselines.ibvs())
+    assert res.record["control"].dtype == np.float32 and res.record["follower"].dtype == np.float32

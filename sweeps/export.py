@@ -1,0 +1,43 @@
+"""Scenarios of a finished sweep as replayable TOML files (for `ftibvs simulate` / `ftibvs animate`).
+
+Sampling is deterministic from the spec's seed, so scenario i is rebuilt exactly rather
+than stored. Noisy sweeps replay with the default noise key (the sweep's per-scenario key
+is not carried by a scenario file).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+import ftibvs_jax as fj
+
+from .spec import SweepSpec, build_sweep, load_spec
+
+
+def export_scenarios(spec, out_dir, indices=None, table=None, max_failures: int = 4, n=None) -> list[str]:
+    """Write scenarios ``indices`` of the sweep (default: its first ``max_failures``
+    failures, read from ``table``, the run's results) to ``out_dir/scenario_<i>.toml``."""
+    spec = spec if isinstance(spec, SweepSpec) else load_spec(spec)
+    if indices is None:
+        if table is None:
+            raise ValueError("export_scenarios needs indices or the sweep's results table")
+        status = np.asarray(table["status"])
+        indices = np.flatnonzero(status != 0)[:max_failures]
+        n = len(status) if n is None else n
+    sw = build_sweep(spec, n)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in (int(j) for j in indices):
+        if not 0 <= i < sw.n:
+            raise ValueError(f"scenario index {i} out of range [0, {sw.n})")
+        sc = fj.scenarios.unbatched(sw.scenarios, i)
+        cfg = sw.configs[int(sw.group[i])].replace(record_every=1)
+        status = "" if table is None else fj.STATUS_NAMES[int(np.asarray(table["status"])[i])]
+        meta = {"name": f"{spec.name}_{i:06d}",
+                "description": f"scenario {i} of sweep {spec.name!r}" + (f" (status in the sweep: {status})" if status else "")}
+        p = out / f"scenario_{i:06d}.toml"
+        fj.dump(p, sc, cfg, meta)
+        paths.append(str(p))
+    return paths

@@ -63,10 +63,10 @@ INT_KEYS = ("ise_m", "ise_n", "iae_m", "iae_n", "itae_m", "itae_n", "effort", "r
 
 @pytree_dataclass
 class Running:
-    """Metrics accumulated in the scan carry over the instants while ok (metrics-only
-    and full mode give the same values). Grouped in a few vectors so each update is
-    one fused op (per-field updates halved the throughput); read them by name with
-    ``Running.get``/``metrics.summary``.
+    """Metrics accumulated over the instants while ok (metrics-only and full mode give
+    the same values), returned grouped in a few vectors; read them by name with
+    ``Running.get`` or ``io.summary``. (Inside the scan they are carried as separate
+    scalars, ``init_running``: a [B, 12] carry with a short minor axis was slower.)
 
     mins [5] (MIN_KEYS): minima of the margins d_lf - r_l - r_f (m), min_j r_jf - r_f (m),
       d_j over obstacles with 0 < lam_j < 1 (m), the boundary margin
@@ -212,11 +212,12 @@ def to_running(run: dict) -> Running:
                    final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"])
 
 
-def step(st: SimState, run: Running, sc: Scenario, cfg: SimConfig, controller, ref):
-    """One control instant k -> k+1. ``ref`` = (obs0, internal0), the valid observation
-    and internal state at t = 0 fed to the controller in place of a failed one's.
+def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref):
+    """One control instant k -> k+1. ``run`` is the running-metric carry
+    (``init_running``); ``ref`` = (obs0, internal0), the valid observation and internal
+    state at t = 0 fed to the controller in place of a failed one's.
 
-    Returns (state, running, record) with the record of instant k.
+    Returns (state, running carry, record) with the record of instant k.
     """
     T = cfg.control_period
     t_k = st.k.astype(sc.robots.h.dtype) * T

@@ -10,11 +10,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# Below this argument g(x) = exp(-1/x) is set to 0: its derivative exp(-1/x)/x**2
-# would overflow to 0*inf for x -> 0+, and below 1/87 the float32 exp is subnormal
-# (slow on x86: it tripled the cost of a whole step). float64: g(1/600) < 1e-260;
-# float32: g(1/85) = 1.2e-37, the smallest normal range; both negligible next to 1.
-_G_XMIN = {"float64": 1.0 / 600.0, "float32": 1.0 / 85.0}
+# Below this argument g(x) = exp(-1/x) < 1e-260: 0 in float32 and negligible in
+# float64, and exp(-1/x)/x**2 (its derivative) would overflow to 0*inf for x -> 0+.
+_G_XMIN = 1.0 / 600.0
 
 
 def safe_div(a, b):
@@ -47,16 +45,14 @@ def sig(x, a, eps=0.0):
     nz = x != 0
     xs = jnp.where(nz, x, 1.0)
     ax = jnp.abs(xs)
-    # The law's exponents 1/2 and 3/2 via sqrt (vectorised, correctly rounded); a
-    # general pow is a slow, data-dependent call on CPU (it tripled Case II's step).
+    # The law's exponents 1/2 and 3/2 via sqrt (correctly rounded, cheaper than pow).
     p = jnp.sqrt(ax) if a == 0.5 else ax * jnp.sqrt(ax) if a == 1.5 else ax ** a
     return jnp.where(nz, jnp.sign(xs) * p, 0.0)
 
 
 def g(x):
     """Eq. (28): g(x) = exp(-1/x) for x > 0, else 0."""
-    x = jnp.asarray(x)
-    pos = x > _G_XMIN["float32" if x.dtype == jnp.float32 else "float64"]
+    pos = x > _G_XMIN
     return jnp.where(pos, jnp.exp(-1.0 / jnp.where(pos, x, 1.0)), 0.0)
 
 

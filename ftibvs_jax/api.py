@@ -34,12 +34,8 @@ class Result:
         return STATUS_NAMES[int(s)] if s.ndim == 0 else [STATUS_NAMES[int(x)] for x in s.ravel()]
 
 
-def _run(sc, cfg, controller, key):
-    return rollout(sc, cfg, controller, key)
-
-
 # The controller is a pytree argument (traced parameters, static switches).
-_single = jax.jit(_run, static_argnames=("cfg",))
+_single = jax.jit(rollout, static_argnames=("cfg",))
 
 
 def _batched_fn(sc, cfg, controller, keys):

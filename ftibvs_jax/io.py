@@ -51,8 +51,7 @@ def summary(res, cfg, meta=None, wall_time=None) -> dict:
     m = res.metrics
     T = cfg.control_period
     n_ok = int(np.asarray(m.n_ok))
-    ise = np.asarray(m.ints)[[INT_KEYS.index("ise_m"), INT_KEYS.index("ise_n")]]
-    rms = np.sqrt(ise / max(n_ok * T, 1e-300))
+    rms = np.asarray(m.rms_error(T))
     out = {
         "scenario": (meta or {}).get("name"),
         "status": STATUS_NAMES[st],

@@ -39,14 +39,8 @@ def leader_inputs(leader: Leader, t: Array):
 
     Segment i holds for t[i] <= t < t[i+1]; the last holds forever.
     """
-    # i = number of switch times t[1:] passed; an exact one-hot sum instead of a gather
-    # (searchsorted + indexing is a gather under vmap, which does not fuse on CPU).
-    S = leader.t.shape[0]
-    if S == 1:
-        return leader.v[0], leader.omega[0]
-    i = jnp.sum((t >= leader.t[1:]).astype(jnp.int32))
-    hot = (jnp.arange(S) == i).astype(leader.v.dtype)
-    return jnp.sum(hot * leader.v), jnp.sum(hot * leader.omega)
+    i = jnp.clip(jnp.searchsorted(leader.t, t, side="right") - 1, 0, leader.t.shape[0] - 1)
+    return leader.v[i], leader.omega[i]
 
 
 def _rk4_increments(p: Pose, v1, v2, v4, w1, w2, w4, dt):

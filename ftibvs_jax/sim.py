@@ -84,6 +84,12 @@ class Running:
     final_error: Array
     n_ok: Array
 
+    def rms_error(self, control_period: float):
+        """[..., 2] RMS of (e_m, e_n) over the ok instants (px); nan with none."""
+        ise = self.ints[..., [INT_KEYS.index("ise_m"), INT_KEYS.index("ise_n")]]
+        span = (self.n_ok * control_period)[..., None]
+        return jnp.where(span > 0, jnp.sqrt(ise / jnp.where(span > 0, span, 1.0)), jnp.nan)
+
     def get(self, name: str):
         if name in MIN_KEYS:
             return self.mins[..., MIN_KEYS.index(name)]

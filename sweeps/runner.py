@@ -153,10 +153,9 @@ def _metrics_table(data: dict, cfgs: list, group: np.ndarray) -> dict:
     T_c = np.asarray([cfgs[g].control_period for g in group])
     n_ok = data["n_ok"].astype(np.int64)
     ok_time = n_ok * T_c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rms = np.sqrt(data["ints"][:, [INT_KEYS.index("ise_m"), INT_KEYS.index("ise_n")]]
-                      / ok_time[:, None])
-    rms[n_ok == 0] = np.nan
+    run = fj.Running(**{k: np.asarray(data[k], np.float64 if k != "n_ok" else np.int64)
+                        for k in ("mins", "ints", "peaks", "settle", "final_error", "n_ok")})
+    rms = np.asarray(run.rms_error(T_c), np.float64)
     f64 = lambda x: np.asarray(x, np.float64)
     mins = f64(data["mins"])
     return {

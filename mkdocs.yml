@@ -2,8 +2,6 @@ site_name: ftibvs-jax
 site_description: A differentiable, batched JAX simulator of the fixed-time IBVS controller of Dai et al. (IEEE TCST 2024)
 copyright: Copyright &copy; 2026 the ftibvs-jax authors (MIT)
 docs_dir: docs
-exclude_docs: |
-  README-proposal.md
 theme:
   name: material
   features:

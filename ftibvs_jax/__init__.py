@@ -3,27 +3,32 @@ controller of Dai, Liang, Lu and Jin (IEEE TCST 2024).
 
 The public API (everything the study packages ``sweeps``, ``tuning`` and ``falsify`` use):
 scenarios and their files (``load``, ``dump``, the pytrees, ``SCENARIO_SHAPES`` /
-``SCENARIO_TABLES``: every leaf of a Scenario by table), the rollout (``rollout``,
+``SCENARIO_TABLES``: every leaf of a Scenario by table), gain sets (``with_gains``: a
+scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``rollout``,
 ``init_state``, ``Running``, ``STATUS_NAMES``), the validated entry points (``simulate``,
 ``simulate_batch``, ``validate_scenario``, ``check_batch``), and the modules ``baselines``
 (other controllers), ``metrics`` (the names of every number), ``io`` (run files) and
-``study`` (the studies' toolbox). Matplotlib (``plotting``, ``animate``) is never imported here.
+``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
+DataFrame; pandas is optional). Matplotlib (``plotting``, ``animate``) is never imported here.
 """
+__version__ = "0.1.0"      # first: the study toolbox reads it (provenance, --version)
+
 from . import baselines, io, metrics, study
 from .config import SimConfig
 from .controller import FTIBVSC, FTState, Observation
 from .params import SHAPES as SCENARIO_SHAPES, TABLES as SCENARIO_TABLES
 from .params import Boundary, Camera, Gains, Leader, Noise, Obstacles, Robots, Scenario
-from .scenarios import NAMES, dump, dumps, load, read_toml, unbatched
+from .scenarios import NAMES, dump, dumps, gain_names, load, read_gains, read_toml, unbatched, with_gains
 from .sim import STATUS_NAMES, Running, SimState, init_state, rollout
 from .validation import check_batch, validate_batch, validate_scenario
 from .api import Result, simulate, simulate_batch, stack
+from .io import to_frame
 
 __all__ = [
     "SimConfig", "FTIBVSC", "FTState", "Observation", "Boundary", "Camera", "Gains", "Leader",
     "Noise", "Obstacles", "Robots", "Scenario", "SCENARIO_SHAPES", "SCENARIO_TABLES", "NAMES", "dump",
     "dumps", "load", "read_toml", "unbatched", "STATUS_NAMES", "Running", "SimState", "init_state",
     "rollout", "validate_scenario", "check_batch", "validate_batch", "Result", "simulate",
-    "simulate_batch", "stack", "baselines", "io", "metrics", "study",
+    "simulate_batch", "stack", "baselines", "io", "metrics", "study", "with_gains", "read_gains", "gain_names",
+    "to_frame",
 ]
-__version__ = "0.1.0"

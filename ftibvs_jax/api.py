@@ -20,18 +20,37 @@ class Result:
 
     final: the SimState after the last instant; metrics: the Running metrics;
     record: dict of [.., R, ...] arrays (see ``rollout``) or None; status: int code(s);
-    event_time: time (s) of the first event, nan if none.
+    event_time: time (s) of the first event, nan if none; config: the SimConfig of the run.
+
+    ``named()`` gives every metric by name (``metrics.named``), ``frame()`` a pandas
+    DataFrame (one row per scenario, ``io.to_frame``).
     """
     final: SimState
     metrics: Running
     record: dict | None
     status: Any
     event_time: Any
+    config: SimConfig | None = None
 
     @property
     def status_name(self):
         s = np.asarray(self.status)
         return STATUS_NAMES[int(s)] if s.ndim == 0 else [STATUS_NAMES[int(x)] for x in s.ravel()]
+
+    def named(self, units: bool = False) -> dict:
+        """{name: value} of every metric (``metrics.METRICS``; NumPy, [B] for a batch), or
+        {name: (value, unit)} with ``units=True``."""
+        if self.config is None:
+            raise ValueError("this Result has no config (it was not made by simulate / simulate_batch): "
+                             "use result.metrics.as_dict(control_period)")
+        return self.metrics.as_dict(self.config.control_period, units)
+
+    def frame(self, what: str = "metrics"):
+        """A pandas DataFrame of this result: ``"metrics"`` (one row per scenario: status,
+        event time, every named metric) or ``"trajectory"`` (one row per recorded instant,
+        single scenario). Needs pandas (``pip install ftibvs-jax[tables]``)."""
+        from .io import to_frame
+        return to_frame(self, what)
 
 
 # The controller is a pytree argument (traced parameters, static switches).
@@ -45,11 +64,11 @@ def _batched_fn(sc, cfg, controller, keys):
 _batched = jax.jit(_batched_fn, static_argnames=("cfg",))
 
 
-def _to_result(out) -> Result:
+def _to_result(out, cfg=None) -> Result:
     st, run, rec = jax.device_get(out)
     rec = None if rec is None else {k: np.asarray(v) for k, v in rec.items()}
     return Result(final=st, metrics=run, record=rec, status=np.asarray(st.status),
-                  event_time=np.asarray(st.event_time))
+                  event_time=np.asarray(st.event_time), config=cfg)
 
 
 def _check_cfg(cfg) -> None:
@@ -121,7 +140,7 @@ def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=No
         key = _check_key(key, None)
     if validate:
         validate_scenario(sc, cfg, controller)
-    return _to_result(_single(sc, cfg, controller, key))
+    return _to_result(_single(sc, cfg, controller, key), cfg)
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
@@ -163,4 +182,4 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
         keys = jnp.zeros((B, 2), jnp.uint32)
     else:
         keys = _check_key(keys, B)
-    return _to_result(_batched(sc, cfg, controller, keys))
+    return _to_result(_batched(sc, cfg, controller, keys), cfg)

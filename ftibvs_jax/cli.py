@@ -47,9 +47,13 @@ def check_out_file(path, flag: str = "--out") -> Path:
 def _load(src: str, args):
     """Load a scenario and apply the command-line overrides. ``--dt`` alone keeps the
     scenario's control period (it must then be a whole multiple of the new dt); give
-    ``--control-period`` to change T_c. Nothing is changed silently."""
+    ``--control-period`` to change T_c. ``--gains FILE`` replaces the gains it names
+    (``fj.with_gains``). Nothing is changed silently."""
     import ftibvs_jax as fj
     sc, cfg, meta = fj.load(src)
+    gains = getattr(args, "gains", None)
+    if isinstance(gains, str):
+        sc = fj.with_gains(sc, gains)
     over = {}
     for k, a in (("duration", "duration"), ("dt", "dt"), ("control_period", "control_period"), ("dtype", "dtype")):
         v = getattr(args, a, None)
@@ -66,16 +70,17 @@ def _load(src: str, args):
         raise ValueError(f"{src} with {flags}: {exc}{hint}") from None
 
 
-def run_one(sc, cfg, meta, out_dir, figures=True, controller=None, quiet=False):
-    """Simulate one scenario and write trajectory, summary, scenario file and figures."""
+def run_one(sc, cfg, meta, out_dir, figures=True, controller=None, quiet=False, seed=None, extra=None):
+    """Simulate one scenario and write trajectory, summary, scenario file and figures.
+    ``seed``: the noise seed (an int, ``fj.simulate``'s key; None: the default key)."""
     import ftibvs_jax as fj
     from ftibvs_jax import io
     long_run = cfg.n_control * cfg.substeps > 20000
     t0 = time.perf_counter()
     res = fj.simulate(sc, cfg.replace(progress=long_run and not quiet, record_every=max(cfg.record_every, 1)),
-                      controller or fj.FTIBVSC())
+                      controller or fj.FTIBVSC(), key=seed)
     wall = time.perf_counter() - t0
-    s = io.write_run(out_dir, res, sc, cfg, meta, wall)
+    s = io.write_run(out_dir, res, sc, cfg, meta, wall, seed=seed, extra=extra)
     if figures:
         from ftibvs_jax import plotting
         plotting.save_all(res.record, sc, out_dir, marks=(meta or {}).get("marks", ()), title=(meta or {}).get("name", ""))
@@ -97,10 +102,15 @@ HEADER = ("| run | status | first event | min leader clearance (m) | min obstacl
 def cmd_simulate(args):
     _setup()
     sc, cfg, meta = _load(args.scenario, args)
+    if args.seed is not None and not cfg.noise:
+        print(f"ftibvs simulate: note: --seed {args.seed} has no effect: {args.scenario} has [sim] noise = false",
+              file=sys.stderr)
     check_out_dir(args.out)
     from ftibvs_jax.study import claim_folder
-    claim_folder(args.out, "simulate", None, {"name": meta.get("name", args.scenario)})  # refuses another command's folder
-    res, s = run_one(sc, cfg, meta, args.out, figures=not args.no_figures)
+    extra = {"gains_file": None if args.gains is None else str(Path(args.gains).resolve())}
+    claim_folder(args.out, "simulate", None, {"name": meta.get("name", args.scenario), "seed": args.seed,
+                                              "source": args.scenario, **extra})  # refuses another command's folder
+    res, s = run_one(sc, cfg, meta, args.out, figures=not args.no_figures, seed=args.seed, extra=extra)
     print(HEADER)
     print(_line(meta.get("name", args.scenario), s))
     print(f"wrote {args.out}/trajectory.npz, summary.json, scenario.toml" + ("" if args.no_figures else " and figures"))
@@ -179,8 +189,14 @@ def cmd_compare(args):
     return compare.main(args)
 
 
+GAINS_HELP = ("a gain set: tuned.json of ftibvs-tune (or its folder), a JSON {name: value} object "
+              "(names K1, K1[0], ..., k2) or a scenario / [gains] TOML file")
+
+
 def main(argv=None) -> int:
+    from ftibvs_jax.study import add_version, run_main
     p = argparse.ArgumentParser(prog="ftibvs", description=__doc__)
+    add_version(p)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("simulate", help="simulate one scenario (a shipped name or a TOML file)")
     s.add_argument("scenario", help="case1 | case2 | experiment | path/to/scenario.toml")
@@ -189,6 +205,9 @@ def main(argv=None) -> int:
     s.add_argument("--dt", type=float, help="RK4 step (s)")
     s.add_argument("--control-period", dest="control_period", type=float, help="controller period T_c (s), a multiple of dt")
     s.add_argument("--dtype", choices=("float32", "float64"))
+    s.add_argument("--gains", metavar="FILE", help="replace the scenario's gains by " + GAINS_HELP)
+    s.add_argument("--seed", type=int, help="seed of the sensor noise (scenarios with [sim] noise = true); "
+                                            "default: the fixed default key")
     s.add_argument("--no-figures", action="store_true")
     s.set_defaults(fn=cmd_simulate)
     r = sub.add_parser("reproduce", help="run the paper's scenarios and write every figure")
@@ -203,21 +222,30 @@ def main(argv=None) -> int:
     a.add_argument("--speed", type=float, default=1.0, help="playback speed (simulated s per real s)")
     a.add_argument("--max-frames", dest="max_frames", type=int, default=None, help="cap on the number of frames")
     a.set_defaults(fn=cmd_animate)
-    c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines on Case I and Case II")
+    c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines (default: on Case I and Case II), "
+                                       "or gain sets on one scenario (--gains)")
+    c.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                   help="scenario names or files (default: case1 case2; with --gains: exactly one)")
     c.add_argument("--out", required=True)
+    c.add_argument("--gains", action="append", metavar="FILE",
+                   help="compare gain sets instead of controllers: " + GAINS_HELP + "; repeat it for each set "
+                        "(the scenario's own gains are included as 'initial')")
+    c.add_argument("--label", action="append", metavar="NAME",
+                   help="a label for each --gains, in order (default: the file's name or folder)")
+    c.add_argument("--duration", type=float, help="simulated time (s)")
     c.set_defaults(fn=cmd_compare)
     from ftibvs_jax import design  # `ftibvs design` (boundary design, eq. (31) inverted)
     design.add_parser(sub)
     args = p.parse_args(argv)
-    try:
-        return args.fn(args)
-    except (ValueError, RuntimeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # e.g. the disk filled up or the folder vanished during the run
-        where = f" ({exc.filename})" if exc.filename else ""
-        print(f"error: {exc.strerror or exc}{where}", file=sys.stderr)
-        return 2
+
+    def body():
+        try:
+            return args.fn(args)
+        except OSError as exc:  # e.g. the disk filled up or the folder vanished during the run
+            where = f" ({exc.filename})" if exc.filename else ""
+            raise ValueError(f"{exc.strerror or exc}{where}") from None
+    # simulate, reproduce, animate and compare rewrite their folder: Ctrl-C says "rerun"
+    return run_main("ftibvs", body, argv, resumable=False, errors=(ValueError, RuntimeError), error_prefix="error: ")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,15 @@
-"""Output files of one run: trajectory.npz, summary.json, scenario.toml (written atomically).
+"""Output files of one run: trajectory.npz, summary.json, scenario.toml (written atomically),
+and any run or study as a pandas DataFrame (``to_frame``).
 
 ``summary`` names every number from ``ftibvs_jax.metrics`` (the vocabulary every table of
 the project uses): ``min_margins`` keyed by ``metrics.MARGIN_NAMES``, ``integrals`` by
-``metrics.INT_KEYS``.
+``metrics.INT_KEYS``. ``write_run`` adds the seed and the provenance record
+(``study.provenance``: versions, backend, git commit, the full configuration).
+
+``to_frame(source)`` reads a ``Result``, a record, a run folder, a ``ftibvs reproduce``
+folder, a sweep folder (``results.npz``), a tuning or a falsification folder into a
+DataFrame whose columns are named as in ``metrics.METRICS``. pandas is an optional
+dependency (``pip install ftibvs-jax[tables]``); nothing else here needs it.
 """
 from __future__ import annotations
 
@@ -12,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
+from .params import scenario_to_dict
 from .scenarios import dump
 from .sim import STATUS_NAMES
 from .study.files import atomic_json, atomic_savez
@@ -53,6 +61,7 @@ def summary(res, cfg, meta=None, wall_time=None) -> dict:
         "rms_error": [n(v["rms_error_m"]), n(v["rms_error_n"])],
         "peak_v": n(v["peak_v"]), "peak_omega": n(v["peak_omega"]),
         "settling_time": [n(v["settle_m"]), n(v["settle_n"])],
+        "settled": [_settled(v["settle_m"]), _settled(v["settle_n"])],
         "ok_instants": int(np.asarray(m.n_ok)),
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
     }
@@ -61,13 +70,204 @@ def summary(res, cfg, meta=None, wall_time=None) -> dict:
     return out
 
 
-def write_run(out_dir, res, sc, cfg, meta=None, wall_time=None) -> dict:
-    """trajectory.npz + summary.json + scenario.toml in ``out_dir``; returns the summary."""
+def _settled(x):
+    """True: settled (a finite settling time); False: never settled (inf); None: no ok instant."""
+    v = float(np.asarray(x))
+    return None if math.isnan(v) else bool(math.isfinite(v))
+
+
+def write_run(out_dir, res, sc, cfg, meta=None, wall_time=None, seed=None, extra=None) -> dict:
+    """trajectory.npz + summary.json + scenario.toml in ``out_dir``; returns the summary.
+
+    seed: the noise seed of the run (None: the default key); extra: more JSON-able fields
+    for the summary (e.g. the gain file applied). The summary gets ``seed`` and
+    ``provenance`` (``study.provenance`` with the full configuration: the SimConfig, every
+    scenario table and the metadata).
+    """
+    from .study.provenance import provenance
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if res.record is not None:
         save_npz(out / "trajectory.npz", {k: res.record[k] for k in TRAJECTORY_KEYS})
     s = summary(res, cfg, meta, wall_time)
+    s["seed"] = seed
+    s.update(extra or {})
+    full = {"meta": dict(meta or {}), "sim": s["config"], **scenario_to_dict(sc)}
+    s["provenance"] = provenance(config=full, seeds={"noise": seed})
     save_json(out / "summary.json", s)
     dump(out / "scenario.toml", sc, cfg.replace(progress=False), {k: v for k, v in (meta or {}).items()})
     return s
+
+
+# --------------------------------------------------------------------------------------
+# tables (pandas, optional)
+# --------------------------------------------------------------------------------------
+# column names of the [T, k] record arrays in a trajectory frame
+RECORD_COLUMNS = {
+    "leader": ("leader_x", "leader_y", "leader_theta"), "follower": ("follower_x", "follower_y", "follower_theta"),
+    "pixel": ("m", "n"), "error": ("e_m", "e_n"), "beta": ("beta_mL", "beta_mH", "beta_nL", "beta_nH"),
+    "control": ("v_f", "omega_f"), "f": ("f1", "f2"), "sel": ("sel_left", "sel_right"),
+}
+
+
+def pandas():
+    """The pandas module, or an ImportError saying how to install it."""
+    try:
+        import pandas as pd
+    except ImportError:
+        raise ImportError("tables need pandas, an optional dependency of ftibvs-jax: "
+                          "pip install 'ftibvs-jax[tables]' (or pip install pandas)") from None
+    return pd
+
+
+def metrics_table(res) -> dict:
+    """{column: [B] array} of a Result (single: B = 1): ``status``, ``status_name``,
+    ``event_time`` and every metric of ``metrics.METRICS``."""
+    if res.config is None:
+        raise ValueError("this Result has no config (not made by simulate / simulate_batch)")
+    st = np.atleast_1d(np.asarray(res.status)).astype(np.int64)
+    named = {k: np.atleast_1d(np.asarray(v, np.float64)) for k, v in res.named().items()}
+    return {"status": st, "status_name": np.asarray([STATUS_NAMES[int(x)] for x in st], dtype=object),
+            "event_time": np.atleast_1d(np.asarray(res.event_time, np.float64)), **named}
+
+
+def record_table(record: dict) -> dict:
+    """{column: [T] array} of a record / trajectory.npz of ONE scenario: ``t``, then the
+    [T, k] arrays split into named columns (``RECORD_COLUMNS``)."""
+    out = {}
+    for k, v in record.items():
+        v = np.asarray(v)
+        if v.ndim == 1:
+            out[k] = v
+        elif v.ndim == 2 and k in RECORD_COLUMNS and v.shape[1] == len(RECORD_COLUMNS[k]):
+            out.update({c: v[:, j] for j, c in enumerate(RECORD_COLUMNS[k])})
+        elif v.ndim == 2:
+            out.update({f"{k}_{j}": v[:, j] for j in range(v.shape[1])})
+        else:
+            raise ValueError(f"record[{k!r}] has shape {v.shape}: a trajectory table takes one scenario "
+                             f"(pick one of a batch with record[k][i])")
+    return out
+
+
+def summary_row(s: dict) -> dict:
+    """One flat row of a ``summary.json`` dict, named as ``metrics.METRICS`` (null margins,
+    i.e. absent ones, become inf; a null settling time is inf when ``settled`` is false)."""
+    inf = math.inf
+    f = lambda x, absent=math.nan: absent if x is None else float(x)
+    row = {"scenario": s.get("scenario"), "status": s["status"],
+           "event_time": math.nan if s.get("event") is None else f(s["event"]["time"])}
+    row.update({f"min_{k}": f(v, inf) for k, v in s["min_margins"].items()})
+    row.update({k: f(v) for k, v in s["integrals"].items()})
+    settled = s.get("settled", [None, None])
+    for j, ch in enumerate("mn"):
+        row[f"rms_error_{ch}"] = f(s["rms_error"][j])
+        row[f"final_error_{ch}"] = f(s["final_error"][j])
+        row[f"settle_{ch}"] = f(s["settling_time"][j], inf if settled[j] is False else math.nan)
+    row.update(peak_v=f(s["peak_v"]), peak_omega=f(s["peak_omega"]), ok_instants=s.get("ok_instants"),
+               seed=s.get("seed"), wall_time_s=s.get("wall_time_s"))
+    return row
+
+
+def _read_json(p: Path):
+    import json
+    return json.loads(p.read_text(encoding="utf-8"))
+
+
+def _folder_table(p: Path, what: str):
+    """{column: list/array} of a results folder, by what it holds."""
+    if what == "trajectory":
+        if not (p / "trajectory.npz").exists():
+            raise ValueError(f"{p}: no trajectory.npz (written by ftibvs simulate / reproduce)")
+        with np.load(p / "trajectory.npz") as z:
+            return record_table({k: z[k] for k in z.files})
+    if (p / "results.npz").exists():                          # a sweep
+        with np.load(p / "results.npz") as z:
+            return {k: z[k] for k in z.files}
+    if (p / "summary.json").exists() and "status" in (s := _read_json(p / "summary.json")):
+        return {k: [v] for k, v in summary_row(s).items()}      # one run (simulate)
+    if (p / "results.json").exists():                         # a tuning run: set x gain set
+        rows = []
+        for set_name, by in _read_json(p / "results.json")["tables"].items():
+            for label, r in by.items():
+                rows.append({"set": set_name, "gains": label,
+                             **{k: v for k, v in r.items() if k != "failures"},
+                             "failures": ", ".join(f"{k} {v}" for k, v in r.get("failures", {}).items())})
+        return rows
+    if (p / "compare.json").exists():                         # ftibvs compare
+        return _read_json(p / "compare.json")
+    if (p / "failures.csv").exists():                         # a falsification run
+        return pandas().read_csv(p / "failures.csv")
+    subs = sorted(q for q in p.iterdir() if q.is_dir() and ((q / "summary.json").exists() or (q / "results.npz").exists()))
+    if subs:                                                  # reproduce / compare_controllers: one block per run
+        pd = pandas()
+        parts = []
+        for q in subs:
+            d = pd.DataFrame(_folder_table(q, what))
+            d.insert(0, "run", q.name)
+            parts.append(d)
+        return pd.concat(parts, ignore_index=True)
+    raise ValueError(f"{p}: not a results folder (no summary.json, results.npz, results.json, compare.json or "
+                     f"failures.csv, nor sub-folders holding them)")
+
+
+def to_frame(source, what: str = "metrics", control_period=None):
+    """A pandas DataFrame of a run or a study.
+
+    Args:
+      source: a ``Result`` (one row per scenario), a ``Running`` (give
+        ``control_period``), a record dict or ``{column: array}`` table, or a path: a run
+        folder of ``ftibvs simulate`` (one row from summary.json), a ``ftibvs reproduce``
+        folder (one row per run, column ``run``), a sweep folder (its results table, one
+        row per scenario; a controller comparison: column ``run`` = controller), a tuning
+        folder (one row per scenario set and gain set), a ``ftibvs compare`` folder, a
+        falsification folder (its failures), a ``trajectory.npz``, ``summary.json`` or
+        ``.csv`` file.
+      what: ``"metrics"`` or ``"trajectory"`` (one row per recorded instant: a single
+        Result, a run folder or trajectory.npz).
+      control_period: T_c (s) for a bare ``Running``.
+    Columns are the names of ``metrics.METRICS`` (units in ``metrics.UNITS``), plus
+    ``status``, ``status_name``, ``event_time`` and the parameter columns of a sweep.
+    ``settle_*`` is inf for "never settled", nan for "no ok instant" (``metrics``).
+    Raises ImportError (how to install pandas) without pandas; ValueError for a source it
+    cannot read.
+    """
+    from .api import Result
+    from .sim import Running
+    pd = pandas()
+    if what not in ("metrics", "trajectory"):
+        raise ValueError(f"what must be 'metrics' or 'trajectory', got {what!r}")
+    if isinstance(source, Result):
+        if what == "trajectory":
+            if source.record is None:
+                raise ValueError("this Result has no record (record_every = 0): simulate with record_every >= 1")
+            return pd.DataFrame(record_table(source.record))
+        return pd.DataFrame(metrics_table(source))
+    if isinstance(source, Running):
+        if control_period is None:
+            raise ValueError("to_frame of a Running needs control_period (T_c, s)")
+        named = source.as_dict(control_period)
+        return pd.DataFrame({k: np.atleast_1d(np.asarray(v, np.float64)) for k, v in named.items()})
+    if isinstance(source, dict):
+        if what == "trajectory" or ("t" in source and "error" in source):
+            return pd.DataFrame(record_table(source))
+        return pd.DataFrame({k: np.asarray(v) for k, v in source.items()})
+    if not isinstance(source, (str, Path)):
+        raise ValueError(f"to_frame takes a Result, a Running, a dict or a path, got {type(source).__name__}")
+    p = Path(source)
+    if not p.exists():
+        raise ValueError(f"{p}: no such file or folder")
+    if p.is_dir():
+        t = _folder_table(p, what)
+        return t if isinstance(t, pd.DataFrame) else pd.DataFrame(t)
+    if p.suffix == ".npz":
+        with np.load(p) as z:
+            d = {k: z[k] for k in z.files}
+        return pd.DataFrame(record_table(d) if "error" in d else d)
+    if p.suffix == ".csv":
+        return pd.read_csv(p)
+    if p.suffix == ".json":
+        s = _read_json(p)
+        if isinstance(s, dict) and "status" in s and "min_margins" in s:
+            return pd.DataFrame([summary_row(s)])
+        return pd.DataFrame(s)
+    raise ValueError(f"{p}: to_frame reads folders and .npz, .csv or .json files")

@@ -15,8 +15,15 @@ Margins (DESIGN 4; positive = safe), in ``MARGIN_NAMES`` order, which is the ord
   occlusion  min d_j over the obstacles with 0 < lam_j < 1 (m): Line 0 clearance
 
 ``named(run, control_period)`` maps a ``Running`` (any leading batch shape) to
-{name: array} with the units of ``UNITS``; ``aggregate`` reduces a batch of named
-numbers to one row (``REDUCTION``). Pure array code (NumPy or JAX arrays); this module
+{name: array} with the units of ``UNITS`` (``with_units`` pairs each with its unit);
+``aggregate`` reduces a batch of named numbers to one row (``REDUCTION``).
+
+Settling times ``settle_m``, ``settle_n`` (s): t_k + T_c of the last ok instant t_k at
+which |e_s| > beta_s_inf, so 0 when the error was always inside beta_s_inf, and a time
+up to the end of the run when it entered for good. When |e_s| > beta_s_inf still holds at
+the LAST ok instant the error never settled and the value is ``inf`` (so it sorts as the
+worst, and a batch mean is inf); with no ok instant at all (an event at t = 0) it is
+``nan``. In ``summary.json`` (no inf in JSON) both are null, and ``settled`` says which. Pure array code (NumPy or JAX arrays); this module
 imports nothing from the simulator, so ``sim`` can import its constants.
 """
 from __future__ import annotations
@@ -61,8 +68,9 @@ METRICS = (
     Metric("rms_error_n", "px", "RMS of e_n over the ok instants (nan with none)"),
     Metric("final_error_m", "px", "e_m at the last ok instant", "mean_abs"),
     Metric("final_error_n", "px", "e_n at the last ok instant", "mean_abs"),
-    Metric("settle_m", "s", "last time |e_m| exceeded beta_m_inf"),
-    Metric("settle_n", "s", "last time |e_n| exceeded beta_n_inf"),
+    Metric("settle_m", "s", "settling time of e_m: the end of the last ok instant with |e_m| > beta_m_inf "
+           "(0: always inside; inf: outside at the last ok instant, never settled; nan: no ok instant)"),
+    Metric("settle_n", "s", "settling time of e_n, as settle_m with beta_n_inf"),
     Metric("peak_v", "m/s", "max |v_f|", "max"),
     Metric("peak_omega", "rad/s", "max |omega_f|", "max"),
     Metric("ok_time", "s", "time simulated before the first event (n_ok T_c)"),
@@ -106,6 +114,7 @@ def named(run, control_period) -> dict:
     out = {f"min_{k}": mins[..., i] for i, k in enumerate(MARGIN_NAMES)}
     out.update({k: ints[..., i] for i, k in enumerate(INT_KEYS)})
     peaks, settle, fe = f(run.peaks), f(run.settle), f(run.final_error)
+    settle = settling_times(settle, n_ok, control_period)
     out.update(rms_error_m=rms[..., 0], rms_error_n=rms[..., 1],
                final_error_m=fe[..., 0], final_error_n=fe[..., 1],
                settle_m=settle[..., 0], settle_n=settle[..., 1],
@@ -113,10 +122,30 @@ def named(run, control_period) -> dict:
     return out
 
 
+def settling_times(settle, n_ok, control_period):
+    """[..., 2] settling times (s) from the raw ``Running.settle`` (t_k + T_c of the last ok
+    instant outside beta_inf): inf where that instant is the last ok one (never settled:
+    settle = n_ok T_c), nan where n_ok = 0. Post-processing only (the scan is unchanged)."""
+    xp = _xp(settle)
+    n = xp.asarray(n_ok)
+    T = xp.asarray(control_period) * xp.ones(xp.shape(n))
+    # settle is a multiple of T_c (computed in the run's dtype): half a period of slack
+    never = settle > ((n - 0.5) * T)[..., None]
+    out = xp.where(never, xp.inf, settle)
+    return xp.where((n == 0)[..., None], xp.nan, out)
+
+
+def with_units(values: dict) -> dict:
+    """{name: (value, unit)} of named numbers (``named``'s output; units from ``UNITS``,
+    "" for a name without one)."""
+    return {k: (v, UNITS.get(k, "")) for k, v in values.items()}
+
+
 def aggregate(values: dict) -> dict:
     """One row of floats from a batch of named numbers {name: [B]} (``REDUCTION``: margins
     by their minimum, peaks by their maximum, final errors by the mean of |e|, the rest by
-    the mean over the scenarios where it is defined (not nan))."""
+    the mean over the scenarios where it is defined (not nan); a settling time is inf
+    as soon as one scenario never settled)."""
     out = {}
     for k, v in values.items():
         v = np.asarray(v, np.float64).reshape(-1)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import SimConfig, _short, real
-from .params import TABLES, Scenario, as_table, check_shapes, scenario_from_dict, scenario_to_dict
+from .params import SHAPES, TABLES, Scenario, as_table, check_shapes, scenario_from_dict, scenario_to_dict
 
 NAMES = ("case1", "case2", "experiment")
 _SIM_KEYS = {f for f in SimConfig.__dataclass_fields__}
@@ -177,3 +177,121 @@ def unbatched(sc: Scenario, i: int) -> Scenario:
     """Scenario i of a batched Scenario (leaves with a leading batch axis)."""
     import jax
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], sc)
+
+
+# --------------------------------------------------------------------------------------
+# gain sets: tuned.json, a scenario's [gains] table, a dict
+# --------------------------------------------------------------------------------------
+SHAPES_GAINS = SHAPES["gains"]
+
+
+def gain_names() -> tuple:
+    """Every name a gain set may use: the [gains] keys of (18)-(21), (36)-(38) (``K1``,
+    ``K2`` are [2] diagonals) and the single diagonal entries ``K1[0]`` (m channel),
+    ``K1[1]``, ``K2[0]``, ``K2[1]`` (the names ``ftibvs-tune`` writes)."""
+    out = []
+    for k, shape in SHAPES_GAINS.items():
+        out.append(k)
+        if shape:
+            out += [f"{k}[{i}]" for i in range(shape[0])]
+    return tuple(out)
+
+
+def read_gains(source) -> dict:
+    """A gain set {name: value} from ``source``:
+
+    * a dict {name: value} (names of ``gain_names``), or a dict with a ``"gains"`` entry
+      (the content of ``tuned.json``);
+    * a ``.json`` file: ``tuned.json`` / ``tuned_cmaes.json`` of ``ftibvs-tune`` (its
+      ``"gains"``) or a flat {name: value} object;
+    * a ``.toml`` file: a scenario file (its ``[gains]`` table) or a bare ``[gains]`` table.
+
+    The names and values are checked by ``with_gains``; a file that cannot be read or
+    holds no gain set is a ValueError naming it.
+    """
+    import json
+    where = "gains"
+    if isinstance(source, (str, os.PathLike)):
+        p = Path(source)
+        where = str(p)
+        if p.suffix.lower() == ".toml":
+            d = read_toml(p)
+        else:
+            if p.is_dir():
+                tuned = p / "tuned.json"
+                if not tuned.exists():
+                    raise ValueError(f"{p}: is a folder without tuned.json; give a gain file (tuned.json of "
+                                     f"ftibvs-tune, a JSON {{name: value}} object or a scenario/[gains] TOML)")
+                p, where = tuned, str(tuned)
+            try:
+                d = json.loads(p.read_text(encoding="utf-8"))
+            except OSError as exc:
+                raise ValueError(f"{p}: cannot read: {exc.strerror or exc}") from None
+            except ValueError as exc:
+                raise ValueError(f"{p}: not valid JSON ({exc}); give tuned.json of ftibvs-tune, a JSON "
+                                 f"{{name: value}} object or a .toml scenario/[gains] file") from None
+    elif isinstance(source, dict):
+        d = source
+    else:
+        raise ValueError(f"a gain set is a dict {{name: value}} or the path of a .json / .toml file, "
+                         f"got {type(source).__name__} {_short(source)}")
+    if isinstance(d, dict) and "gains" in d:
+        d = d["gains"]
+    if not isinstance(d, dict) or not d:
+        raise ValueError(f"{where}: holds no gain set (want {{name: value}} with names from "
+                         f"{', '.join(gain_names())})")
+    return dict(d)
+
+
+def with_gains(sc: Scenario, gains) -> Scenario:
+    """``sc`` with the gains of a gain set replaced (the other gains kept).
+
+    Args:
+      sc: a Scenario (unbatched, or batched: every scenario gets the same values).
+      gains: a gain set, see ``read_gains``: a dict {name: value} such as
+        ``{"K1[0]": 10.2, "kappa_m": 0.4}`` or ``{"K1": [3.0, 3.0]}``, ``tuned.json`` (or its
+        folder), or a scenario / [gains] TOML file.
+    Returns a new Scenario (NumPy leaves; the leaf dtypes are kept).
+    Raises ValueError naming the gain (and the source) for an unknown name, a wrong shape
+    (``K1`` takes [2] values, ``K1[0]`` and the others one number), a value that is not a
+    finite number, or a name given twice (``K1`` and ``K1[0]``). The ranges (gains > 0)
+    are checked by ``validate_scenario`` as for any scenario.
+    """
+    if not isinstance(sc, Scenario):
+        raise ValueError(f"with_gains takes a Scenario, got {type(sc).__name__}")
+    where = f"{gains}: " if isinstance(gains, (str, os.PathLike)) else ""
+    d = read_gains(gains)
+    names = gain_names()
+    new = {k: np.array(getattr(sc.gains, k), copy=True) for k in SHAPES_GAINS}
+    set_entries = {}
+    for name, value in d.items():
+        if name not in names:
+            raise ValueError(f"{where}unknown gain {name!r}; allowed: {', '.join(names)}")
+        base, _, idx = str(name).partition("[")
+        shape = SHAPES_GAINS[base]
+        want = () if idx else shape
+        hint = (f"a list of {want[0]} numbers (the diagonal), or {base}[0] / {base}[1] for one entry" if want
+                else "one number")
+        flat = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(x, (bool, str, np.bool_)) for x in flat):
+            raise ValueError(f"{where}gain {name}: must be {hint}, got {_short(value)}")
+        try:
+            v = np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}gain {name}: must be {hint}, got {_short(value)}") from None
+        if v.shape != want:
+            raise ValueError(f"{where}gain {name}: wrong shape {v.shape}, must be {hint}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{where}gain {name} = {_short(value)}: must be finite")
+        entries = [int(idx[:-1])] if idx else (list(range(shape[0])) if shape else [None])
+        for i in entries:
+            key = base if i is None else f"{base}[{i}]"
+            if key in set_entries:
+                raise ValueError(f"{where}gain {key} is given twice ({set_entries[key]!r} and {name!r})")
+            set_entries[key] = name
+        leaf = new[base]
+        if idx:
+            leaf[..., int(idx[:-1])] = v
+        else:
+            leaf[...] = v
+    return sc.replace(gains=sc.gains.replace(**new))

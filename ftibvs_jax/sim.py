@@ -91,7 +91,7 @@ class SimState:
 class Running:
     """Metrics accumulated over the instants while ok (metrics-only and full mode give
     the same values), returned grouped in a few vectors; read them by name with
-    ``Running.get`` or ``io.summary``. (Inside the scan they are carried as separate
+    ``Running.as_dict(T_c)``, ``Running.get`` or ``io.summary``. (Inside the scan they are carried as separate
     scalars, ``init_running``: a [B, 12] carry with a short minor axis was slower.)
 
     mins [5] (metrics.MARGIN_NAMES): minima of the boundary margin
@@ -113,6 +113,14 @@ class Running:
     def rms_error(self, control_period: float):
         """[..., 2] RMS of (e_m, e_n) over the ok instants (px); nan with none (metrics.rms_error)."""
         return rms_error(self.ints, self.n_ok, control_period)
+
+    def as_dict(self, control_period, units: bool = False) -> dict:
+        """Every metric by name: {name: array [...]} (``metrics.named``; names and units in
+        ``metrics.METRICS``), or {name: (array, unit)} with ``units=True``.
+        control_period: T_c (s), a scalar or one per scenario [...]."""
+        from . import metrics
+        d = metrics.named(self, control_period)
+        return metrics.with_units(d) if units else d
 
     def get(self, name: str):
         if name in MIN_KEYS:

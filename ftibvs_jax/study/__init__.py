@@ -7,6 +7,11 @@
   to the config file and one unknown-key error (``read_config``, ``resolve_path``,
   ``check_keys``).
 - ``progress``: one progress line (``Progress``).
+- ``provenance``: the one provenance record of every results folder (``provenance``:
+  package, jax/jaxlib versions, backend, git commit when available, command, seeds,
+  configuration) and the ``--version`` line (``version_string``).
+- ``cli``: what every command shares: ``add_version(parser)`` and ``run_main`` (errors as
+  one line with exit code 2, Ctrl-C as one line with the resume command and exit code 130).
 - ``timing``: one gradient-cost timer (``cost_ratio``): how many forward rollouts one
   gradient step is counted as.
 - ``assumption1``: the leader's closed-form path and the one Assumption-1 check (with its
@@ -18,7 +23,10 @@ from .assumption1 import REASONS as ASSUMPTION1_REASONS, assumption1, leader_pat
 from .config import check_keys, read_config, resolve_path
 from .files import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
 from .progress import Progress
+from .provenance import git_info, provenance, version_string
+from .cli import add_version, run_main
 from .timing import cost_ratio
 
 __all__ = ["ASSUMPTION1_REASONS", "assumption1", "leader_path", "check_keys", "read_config", "resolve_path",
-           "RUN_FILE", "atomic_json", "atomic_savez", "atomic_write", "claim_folder", "Progress", "cost_ratio"]
+           "RUN_FILE", "atomic_json", "atomic_savez", "atomic_write", "claim_folder", "Progress", "cost_ratio",
+           "git_info", "provenance", "version_string", "add_version", "run_main"]

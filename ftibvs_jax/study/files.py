@@ -6,8 +6,10 @@ half of one.
 
 Every output folder (``ftibvs simulate --out``, ``ftibvs-sweep --out``, ``ftibvs-tune
 --out``, ``ftibvs-falsify --out``) holds ``run.json`` = {"kind": the command, "fingerprint":
-what identifies the run, ...}. ``claim_folder`` creates it, or reopens a folder of the same
-kind (and fingerprint, where the command resumes), and refuses anything else.
+what identifies the run, "provenance": ``provenance.provenance()`` (package, jax and jaxlib
+versions, backend, git commit, command line, time), ...}. ``claim_folder`` creates it, or
+reopens a folder of the same kind (and fingerprint, where the command resumes), and
+refuses anything else. A resumed run keeps the ``run.json`` (and provenance) of its start.
 """
 from __future__ import annotations
 
@@ -67,7 +69,8 @@ def claim_folder(out, kind: str, fingerprint: str | None = None, info: dict | No
       kind: the command writing it ("simulate", "sweep", "tune", "falsify").
       fingerprint: what identifies a resumable run (a spec or config hash); None: any run
         of this kind may write the folder again.
-      info: more JSON-able fields for ``run.json`` (name, config, ...).
+      info: more JSON-able fields for ``run.json`` (name, config, seeds, ...); the
+        ``provenance`` field is added here.
     Returns:
       the previous ``run.json`` dict when the folder already held this run, else None
       (the folder was created or was empty, and ``run.json`` was written).
@@ -93,11 +96,17 @@ def claim_folder(out, kind: str, fingerprint: str | None = None, info: dict | No
                              f"{old.get('fingerprint')}) than this one ({(info or {}).get('name')!r}, fingerprint "
                              f"{fingerprint}); its files are kept: choose another --out or delete the folder")
         if fingerprint is None:           # a non-resumable run of the same kind: rewrite the marker
-            atomic_json(marker, {"kind": kind, "fingerprint": None, **(info or {})}, indent=1, sort_keys=True)
+            _write_marker(marker, kind, None, info)
         return old
     if out.exists() and any(not p.name.startswith(".") for p in out.iterdir()):
         raise ValueError(f"output folder {out} is not empty and holds no {RUN_FILE}: not a folder written by an "
                          f"ftibvs command; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    atomic_json(marker, {"kind": kind, "fingerprint": fingerprint, **(info or {})}, indent=1, sort_keys=True)
+    _write_marker(marker, kind, fingerprint, info)
     return None
+
+
+def _write_marker(marker: Path, kind: str, fingerprint, info) -> None:
+    from .provenance import provenance
+    atomic_json(marker, {"kind": kind, "fingerprint": fingerprint, "provenance": provenance(), **(info or {})},
+                indent=1, sort_keys=True)

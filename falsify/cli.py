@@ -9,7 +9,13 @@ Writes into DIR:
   failures.csv      every confirmed failure: id, source, cause, time, period, rollouts, kind,
                     replay check (saved ones);
   failures/<id>/    scenario.toml (replay with `ftibvs simulate FILE --out D`), summary.json
-                    (cause, time, kind, geometry, parameters) and the four figures.
+                    (cause, time, kind, geometry, parameters) and the four figures;
+  run.json          the command's marker with its provenance (``ftibvs_jax.study``).
+
+summary.json also holds the full config (after the command-line overrides), the seed and
+the provenance record (package, jax/jaxlib versions, backend, git commit).
+``--n`` is ``--starts`` (the number of search starts), for the same flag as the other
+commands. A falsification does not resume: Ctrl-C prints the command that reruns it.
 """
 from __future__ import annotations
 
@@ -52,19 +58,20 @@ def plot_comparison(traces, path, title=""):
     plt.close(fig)
 
 
-def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
-    """Run the gradient search, the random baseline, save confirmed failures; returns the summary."""
+def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> dict:
+    """Run the gradient search, the random baseline, save confirmed failures; returns the summary.
+    ``config``: the parsed config (with overrides) recorded in summary.json and run.json."""
     import io
 
     import numpy as np
 
-    from ftibvs_jax.study import atomic_json, atomic_write, claim_folder
+    from ftibvs_jax.study import atomic_json, atomic_write, claim_folder, provenance
 
     from .failures import save_failure
     from .search import cause_name, gradient_search, measure_ratio, random_search
     from .space import feasibility, from_box, sample_valid
     out = Path(out_dir)
-    claim_folder(out, "falsify", None, {"name": prob.name})
+    claim_folder(out, "falsify", None, {"name": prob.name, "config": config, "seed": prob.seed})
     figures = prob.figures if figures is None else figures
     baseline = prob.baseline if baseline is None else baseline
     log(f"{prob.name}: {prob.layout.dim} searched parameters, {prob.starts} starts x {prob.steps} steps, "
@@ -134,7 +141,9 @@ def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
             "gradient": per_method(grad_tr, t_grad),
             "random": per_method(traces[1], t_rand) if len(traces) > 1 else None,
             "saved": sorted(saved), "all_replays_match": all(s["replay_matches"] for s in saved.values()),
-            "wall_s": round(time.perf_counter() - t0, 2)}
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "seed": prob.seed, "config": config,
+            "provenance": provenance(config=config, seeds={"seed": prob.seed})}
     atomic_json(out / "summary.json", summ)
     g, r = summ["gradient"], summ["random"]
     log(f"gradient: {g['failures']} failures in {g['rollouts']:.0f} rollouts {g['by_cause']}, worst margin "
@@ -145,11 +154,29 @@ def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
     return summ
 
 
+def config_dict(source, overrides: dict) -> dict:
+    """The parsed config (a dict; shipped name, path or dict) with ``overrides``
+    {section.key: value} applied, as ``load_config`` reads it (for the records)."""
+    from ftibvs_jax.study import read_config
+    d, _ = read_config(source, "falsification config", Path(__file__).parent / "configs")
+    for k, v in overrides.items():
+        sec, _, key = k.partition(".")
+        if key:
+            if not isinstance(d.get(sec, {}), dict):
+                continue                 # load_config reports the bad table
+            d.setdefault(sec, {})[key] = v
+        else:
+            d[sec] = v
+    return d
+
+
 def main(argv=None) -> int:
+    from ftibvs_jax.study import add_version, run_main
     ap = argparse.ArgumentParser(prog="ftibvs-falsify", description=__doc__.split("\n")[0])
+    add_version(ap)
     ap.add_argument("config", help="falsification config (TOML), e.g. falsify/configs/case2.toml")
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--starts", type=int, help="override search.starts")
+    ap.add_argument("--starts", "--n", dest="starts", type=int, help="override search.starts (the number of starts)")
     ap.add_argument("--steps", type=int, help="override search.steps")
     ap.add_argument("--seed", type=int, help="override seed")
     ap.add_argument("--duration", type=float, help="override sim.duration (s)")
@@ -168,8 +195,12 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"ftibvs-falsify: {exc}", file=sys.stderr)
         return 2
-    run(prob, args.out, figures=False if args.no_figures else None, baseline=False if args.no_baseline else None)
-    return 0
+
+    def body():
+        run(prob, args.out, figures=False if args.no_figures else None, baseline=False if args.no_baseline else None,
+            config=config_dict(args.config, over))
+        return 0
+    return run_main("ftibvs-falsify", body, argv, resumable=False)
 
 
 if __name__ == "__main__":

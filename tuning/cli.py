@@ -1,13 +1,24 @@
 """``ftibvs-tune CONFIG --out DIR``: gradient tuning, the CMA-ES baseline, evaluation.
 
-Writes into DIR: run.json (the config), checkpoint.npz and log.csv (resumable
-gradient run), tuned.json (best gains), cmaes_log.csv, results.json and results.md
-(tables: paper vs tuned gains on held-out, training and paper scenarios; cost against
-rollouts for gradient vs CMA-ES), loss.png, trajectories_<paper>.png, errors_<paper>.png.
+Writes into DIR: run.json (the config and its provenance), checkpoint.npz and log.csv
+(resumable gradient run), tuned.json (best gains), tuned_scenario.toml (the training base
+scenario with the tuned gains: ``ftibvs simulate DIR/tuned_scenario.toml``; one
+``tuned_scenario_<name>.toml`` per scenario when [train] lists several),
+tuned_cmaes.json (CMA-ES's best gains, same format as tuned.json), cmaes_log.csv,
+results.json and results.md (tables: initial vs tuned gains on held-out, training and
+paper scenarios; cost against rollouts for gradient vs CMA-ES), loss.png,
+trajectories_<paper>.png, errors_<paper>.png.
+
+The gain sets are labelled ``initial`` (the gains of the training base scenario: for a
+shipped scenario, the paper's), ``gradient`` and ``cma-es``.
+``--duration``, ``--n`` and ``--seed`` override the training set's horizon, size and
+sampling seed (a new run: another fingerprint, so another --out folder). Ctrl-C stops
+the run with one line giving the command that resumes it.
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from pathlib import Path
@@ -64,21 +75,88 @@ def format_compare(c: dict) -> str:
     return "\n".join(s) + "\n"
 
 
-def run(config, out, iters=None, cmaes=None, progress=True, figures=True) -> dict:
-    """The whole pipeline (Python API of the CLI); returns the results dict."""
+def with_overrides(config, duration=None, n=None, seed=None):
+    """The TuneConfig of ``config`` with the command-line overrides applied (checked again):
+    ``duration`` (s) -> train.sim.duration (and heldout.sim.duration where [heldout] has
+    its own [sim]); ``n`` -> train.n; ``seed`` -> train.seed and, for a sampled held-out
+    set, heldout.seed = seed + 1000. ``n`` and ``seed`` need a sampled training set
+    (train.base), not a fixed list (train.scenarios): ValueError naming the flag."""
+    from .config import load_config
+    cfg = load_config(config)
+    if duration is None and n is None and seed is None:
+        return cfg
+    raw = copy.deepcopy(cfg.raw)
+    t, h = raw["train"], raw.get("heldout")
+    if duration is not None:
+        t.setdefault("sim", {})["duration"] = duration
+        if h is not None and "sim" in h:
+            h["sim"]["duration"] = duration
+    for flag, key, v in (("--n", "n", n), ("--seed", "seed", seed)):
+        if v is None:
+            continue
+        if "scenarios" in t:
+            raise ValueError(f"{flag}: the training set of {cfg.name!r} is a fixed list (train.scenarios); "
+                             f"{flag} sets train.{key} of a sampled set (train.base): edit the list instead")
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "n" else 0):
+            raise ValueError(f"{flag} must be an integer >= {1 if key == 'n' else 0}, got {v!r}")
+        t[key] = v
+    if seed is not None and h is not None and "scenarios" not in h:
+        h["seed"] = seed + 1000
+    raw.setdefault("name", cfg.name)
+    try:
+        new = load_config(raw)
+    except ValueError as exc:
+        raise ValueError(f"{cfg.source or cfg.name} with the overrides: {exc}") from None
+    new.source = cfg.source
+    return new
+
+
+def _resume_note(out: Path, config, iters) -> str | None:
+    """'resuming OUT at iteration k of N' when ``out`` holds a checkpoint of this run."""
+    from .train import CKPT_FILE
+    ck = Path(out) / CKPT_FILE
+    if not ck.exists():
+        return None
+    with np.load(ck) as z:
+        k = int(z["iteration"])
+    total = int(iters if iters is not None else config.optimizer()["iters"])
+    if k >= total:
+        return f"ftibvs-tune: {out} holds the finished gradient run ({k} iterations): evaluating it again"
+    return f"ftibvs-tune: resuming {out} at iteration {k} of {total} ({CKPT_FILE})"
+
+
+def seeds_of(config) -> dict:
+    """The seeds of a tuning run: the training and held-out samplers and CMA-ES."""
+    t, h = config.raw["train"], config.raw.get("heldout")
+    train_seed = None if "scenarios" in t else int(t.get("seed", 0))
+    held = None
+    if h is not None and "scenarios" not in h:
+        held = int(h.get("seed", (train_seed or 0) + 1000))
+    elif h is None and "scenarios" not in t:
+        held = (train_seed or 0) + 1000
+    return {"train": train_seed, "heldout": held, "cmaes": int(config.cmaes()["seed"])}
+
+
+def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=None) -> dict:
+    """The whole pipeline (Python API of the CLI); returns the results dict.
+    ``log``: where the one-line notes go (resumed run, reused CMA-ES run); default stderr."""
     import jax
     jax.config.update("jax_enable_x64", True)
     from .cmaes import run_cmaes
-    from .evaluate import evaluate, format_tables, write_figures
-    from ftibvs_jax.study import atomic_write
+    from .evaluate import evaluate, format_tables, write_figures, write_tuned_scenarios
+    from ftibvs_jax.study import atomic_write, provenance
 
     from .config import load_config
     from .problem import build_problem
     from .train import prepare_out, train
 
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     config = load_config(config)
     out = Path(out)
-    prepare_out(out, config)  # fails early for a folder of another run
+    if prepare_out(out, config):  # fails early for a folder of another run
+        note = _resume_note(out, config, iters)
+        if note:
+            log(note)
     prob = build_problem(config)
     res = train(config, out, problem=prob, max_iters=iters, progress=progress)
     c = config.cmaes()
@@ -92,27 +170,40 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True) -> dic
             cma = None
         if cma is not None:
             cma["best_gains"] = prob.obj.spec.values(cma["best_theta"])
+            log(f"ftibvs-tune: reusing the finished CMA-ES run in {out} ({float(cma.get('rollouts', 0.0)):.0f} rollouts)")
     if use_cma and cma is None:
         cma = run_cmaes(prob, budget, c["sigma0"], c["popsize"], c["seed"],
                         out, progress, c["max_generations"])
-    thetas = {"paper": prob.theta0, "gradient": res["best_theta"]}
+    # "initial": the gains of the training base scenario (the paper's for a shipped one)
+    thetas = {"initial": prob.theta0, "gradient": res["best_theta"]}
     if cma is not None:
         thetas["cma-es"] = cma["best_theta"]
+        atomic_write(out / "tuned_cmaes.json", json.dumps({
+            "name": config.name, "method": "cma-es", "best_loss": cma.get("best_loss"), "gains": cma["best_gains"],
+            "initial_gains": res["initial_gains"], "theta": np.asarray(cma["best_theta"]).tolist(),
+            "rollouts": cma.get("rollouts")}, indent=1, default=float))
+    scen = write_tuned_scenarios(out, config, res["best_gains"], "gradient", res["best_loss"])
     tables = evaluate(prob, thetas)
     cmp = compare(res["history"], cma)
     result = {"name": config.name, "tuned": {"gradient": res["best_gains"],
                                               **({"cma-es": cma["best_gains"]} if cma else {})},
-              "paper_gains": res["initial_gains"], "grad_cost": res["cost"], "comparison": cmp,
+              "initial_gains": res["initial_gains"], "tuned_scenarios": [p.name for p in scen],
+              "grad_cost": res["cost"], "comparison": cmp,
               "tables": tables, "train_report": prob.train.report,
               "heldout_report": prob.heldout.report if prob.heldout else None,
-              "cmaes_popsize": cma["popsize"] if cma else None}
+              "cmaes_popsize": cma["popsize"] if cma else None,
+              "provenance": provenance(config=config.raw, seeds=seeds_of(config))}
     atomic_write(out / "results.json", json.dumps(result, indent=1, default=float))
     md = [f"# {config.name}\n", config.raw.get("description", ""), "\n**gains**\n",
-          "| parameter | paper | gradient |" + (" CMA-ES |" if cma else ""),
+          "| parameter | initial | gradient |" + (" CMA-ES |" if cma else ""),
           "|---|---|---|" + ("---|" if cma else "")]
     for n in prob.obj.spec.names:
         md.append(f"| {n} | {res['initial_gains'][n]:.4g} | {res['best_gains'][n]:.4g} |"
                   + (f" {cma['best_gains'][n]:.4g} |" if cma else ""))
+    md.append(f"\n*initial*: the gains of the training base scenario ({_bases_text(config)}; for a shipped "
+              f"scenario these are the paper's). The tuned gains as a scenario: "
+              f"{', '.join('`' + p.name + '`' for p in scen)} (`ftibvs simulate {scen[0].name} --out DIR`, or "
+              f"`ftibvs compare SCENARIO --gains tuned.json --out DIR`).\n")
     gc = res["cost"]
     md.append(f"\nA gradient step is counted as {gc['ratio']:.2f} rollouts per scenario "
               f"(measured wall time of a training step {gc['grad_s']:.3f} s / forward {gc['forward_s']:.3f} s "
@@ -125,23 +216,35 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True) -> dic
     return result
 
 
+def _bases_text(config) -> str:
+    from .evaluate import train_bases
+    return ", ".join(str(b) for b in train_bases(config))
+
+
 def main(argv=None) -> int:
+    from ftibvs_jax.study import add_version, run_main
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
                                  "through batched rollouts, with a CMA-ES baseline and an evaluation.")
+    add_version(ap)
     ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety)")
     ap.add_argument("--out", required=True, help="output folder (resumes a killed run of the same config)")
     ap.add_argument("--iters", type=int, default=None, help="override optimizer.iters")
+    ap.add_argument("--duration", type=float, default=None, help="override the training (and held-out) horizon "
+                    "train.sim.duration (s)")
+    ap.add_argument("--n", type=int, default=None, help="override train.n, the number of training scenarios")
+    ap.add_argument("--seed", type=int, default=None, help="override train.seed (a sampled held-out set gets "
+                    "seed + 1000)")
     ap.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     a = ap.parse_args(argv)
-    try:
-        result = run(a.config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
-    except ValueError as exc:
-        print(f"ftibvs-tune: error: {exc}", file=sys.stderr)
-        return 2
-    print((Path(a.out) / "results.md").read_text())
-    return 0
+
+    def body():
+        config = with_overrides(a.config, a.duration, a.n, a.seed)
+        run(config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
+        print((Path(a.out) / "results.md").read_text())
+        return 0
+    return run_main("ftibvs-tune", body, argv, resumable=True)
 
 
 if __name__ == "__main__":

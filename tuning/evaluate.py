@@ -1,13 +1,16 @@
-"""Evaluation of tuned gains against the paper's: tables and figures.
+"""Evaluation of tuned gains against the initial ones: tables, figures, tuned scenarios.
 
-``evaluate(prob, thetas)`` runs every labelled z (e.g. {"paper": theta0, "gradient": ...,
+``evaluate(prob, thetas)`` runs every labelled z (e.g. {"initial": theta0, "gradient": ...,
 "cma-es": ...}) on the held-out set, the training set and the paper's scenarios (at
 their own horizon) and returns {set: {label: row}} where a row holds the objective's
 cost (same weights and normalisers as training), the failure rate and the sweeps'
 metrics (means over scenarios; margins as minima over scenarios).
+The label ``initial`` is used for the starting gains whatever the base scenario (a
+user's own scenario or a shipped one, whose gains are the paper's).
 ``write_figures`` draws the loss curves (cost against counted rollouts) and the
 before/after trajectories and errors of a paper scenario (matplotlib, Agg, imported
-lazily).
+lazily). ``write_tuned_scenarios`` writes each training base scenario with the tuned
+gains (``tuned_scenario.toml``), loadable by ``ftibvs_jax.load``.
 """
 from __future__ import annotations
 
@@ -73,6 +76,56 @@ def evaluate(prob, thetas: dict) -> dict:
                                    jnp.zeros((1, 2), jnp.uint32), prob.controller)
             res[f"paper:{nm}"][label] = summary_row(jax.device_get(info), cfg)
     return res
+
+
+def train_bases(config) -> list[str]:
+    """The training base scenarios of a tuning config: [train.base] or the distinct
+    entries of train.scenarios (names or paths, in order)."""
+    t = config.raw["train"]
+    if "scenarios" in t:
+        return list(dict.fromkeys(str(s) for s in t["scenarios"]))
+    return [str(t["base"])]
+
+
+def tuned_scenario_names(bases) -> list[str]:
+    """File names of the tuned scenarios: ``tuned_scenario.toml`` for one base, else
+    ``tuned_scenario_<stem>.toml`` per base (made distinct with _2, _3)."""
+    if len(bases) == 1:
+        return ["tuned_scenario.toml"]
+    out = []
+    for b in bases:
+        stem, k = Path(b).stem, 2
+        name = f"tuned_scenario_{stem}.toml"
+        while name in out:
+            name, k = f"tuned_scenario_{stem}_{k}.toml", k + 1
+        out.append(name)
+    return out
+
+
+def write_tuned_scenarios(out, config, gains: dict, method: str = "gradient", loss=None) -> list[Path]:
+    """Write each training base scenario with ``gains`` ({"K1[0]": ...}, tuned.json's
+    names) into ``out`` (``tuned_scenario_names``): the base file's own [sim], tables and
+    marks, the tuned entries replaced (``ftibvs_jax.with_gains``), a header comment with
+    the config, method and provenance. Returns the paths."""
+    from ftibvs_jax.study import atomic_write, git_info, package_version
+    out = Path(out)
+    paths = []
+    g = git_info()
+    for base, fname in zip(train_bases(config), tuned_scenario_names(train_bases(config))):
+        sc, cfg, meta = fj.load(base)
+        sc = fj.with_gains(sc, gains)
+        name = meta.get("name") or Path(base).stem
+        desc = (f"{name} with the gains tuned by ftibvs-tune {config.name!r} ({method}"
+                + (f", best training loss {float(loss):.6g}" if loss is not None else "") + ")")
+        meta = dict(meta, name=f"{name}_tuned", description=desc + (f"; {meta['description']}"
+                                                                     if meta.get("description") else ""))
+        head = [f"# {desc}.", f"# base scenario: {base}; tuned entries: {', '.join(gains)}",
+                f"# ftibvs-jax {package_version()}" + ("" if g is None else f", git {g['commit']}"
+                                                       + (" (dirty)" if g["dirty"] else "")),
+                f"# run it: ftibvs simulate {out / fname} --out DIR"]
+        atomic_write(out / fname, "\n".join(head) + "\n" + fj.dumps(sc, cfg, meta))
+        paths.append(out / fname)
+    return paths
 
 
 def format_tables(res: dict) -> str:

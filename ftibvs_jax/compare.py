@@ -18,7 +18,8 @@ COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab
 
 
 def _case_name(case, meta) -> str:
-    return meta.get("name") or Path(str(case)).stem
+    # the file's stem, not meta["name"]: it names the figure files, so it must be a safe file name
+    return Path(str(case)).stem
 
 
 def run(cases=("case1", "case2"), names=None, duration=None) -> dict:

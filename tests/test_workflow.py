@@ -264,6 +264,8 @@ def test_run_main_one_line_messages():
     buf = io.StringIO()
     assert study.run_main("ftibvs-x", bad, [], stream=buf) == 2 and buf.getvalue() == "ftibvs-x: error: n must be >= 1\n"
     assert study.run_main("ftibvs-x", lambda: None, []) == 0
+    assert study.resume_line("ftibvs-sweep", "runs/s", 3000, 10000, "scenarios", "12 chunks done") == \
+        "ftibvs-sweep: resuming runs/s at 3000 of 10000 scenarios (12 chunks done)"
 
 
 def test_ctrl_c_in_each_command_is_one_line(tmp_path, capsys, monkeypatch):

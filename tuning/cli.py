@@ -113,6 +113,8 @@ def with_overrides(config, duration=None, n=None, seed=None):
 
 def _resume_note(out: Path, config, iters) -> str | None:
     """'resuming OUT at iteration k of N' when ``out`` holds a checkpoint of this run."""
+    from ftibvs_jax.study import resume_line
+
     from .train import CKPT_FILE
     ck = Path(out) / CKPT_FILE
     if not ck.exists():
@@ -122,7 +124,7 @@ def _resume_note(out: Path, config, iters) -> str | None:
     total = int(iters if iters is not None else config.optimizer()["iters"])
     if k >= total:
         return f"ftibvs-tune: {out} holds the finished gradient run ({k} iterations): evaluating it again"
-    return f"ftibvs-tune: resuming {out} at iteration {k} of {total} ({CKPT_FILE})"
+    return resume_line("ftibvs-tune", out, k, total, "iteration", CKPT_FILE)
 
 
 def seeds_of(config) -> dict:

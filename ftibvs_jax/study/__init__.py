@@ -24,9 +24,9 @@ from .config import check_keys, read_config, resolve_path
 from .files import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
 from .progress import Progress
 from .provenance import git_info, package_version, provenance, version_string
-from .cli import add_version, run_main
+from .cli import add_version, resume_line, run_main
 from .timing import cost_ratio
 
 __all__ = ["ASSUMPTION1_REASONS", "assumption1", "leader_path", "check_keys", "read_config", "resolve_path",
            "RUN_FILE", "atomic_json", "atomic_savez", "atomic_write", "claim_folder", "Progress", "cost_ratio",
-           "git_info", "package_version", "provenance", "version_string", "add_version", "run_main"]
+           "git_info", "package_version", "provenance", "version_string", "add_version", "resume_line", "run_main"]

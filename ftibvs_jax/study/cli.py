@@ -1,7 +1,8 @@
 """What every command line of the project shares (``ftibvs``, ``ftibvs-sweep``,
 ``ftibvs-tune``, ``ftibvs-falsify``): ``--version``, the one-line errors and Ctrl-C.
 
-Adopting it in a command is two lines::
+A resumed run says where it starts again with ``resume_line``. Adopting it in a command
+is two lines::
 
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", ...)
     add_version(ap)                       # --version: "ftibvs-sweep 0.1.0 (jax ..., git ...)"
@@ -40,6 +41,14 @@ def interrupted_message(prog: str, argv=None, resumable: bool = True) -> str:
     if resumable:
         return f"{prog}: interrupted; finished work is kept: resume with: {cmd}"
     return f"{prog}: interrupted (this command does not resume); rerun with: {cmd}"
+
+
+def resume_line(prog: str, out, done: int, total: int, unit: str, detail: str = "") -> str:
+    """The one line a resumed run prints: ``PROG: resuming OUT at DONE of TOTAL UNIT (DETAIL)``,
+    e.g. ``ftibvs-tune: resuming runs/t at iteration 12 of 40 (checkpoint.npz)`` (unit
+    "iteration") or ``ftibvs-sweep: resuming runs/s at 3000 of 10000 scenarios (12 chunks done)``."""
+    what = f"{unit} {done} of {total}" if unit in ("iteration", "generation", "step") else f"{done} of {total} {unit}"
+    return f"{prog}: resuming {out} at {what}" + (f" ({detail})" if detail else "")
 
 
 def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueError,), stream=None,

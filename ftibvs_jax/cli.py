@@ -176,8 +176,19 @@ def cmd_animate(args):
     _setup()
     check_out_file(args.out)
     from ftibvs_jax import animate
-    info = animate.animate(args.source, args.out, fps=args.fps, speed=args.speed, max_frames=args.max_frames,
-                           progress=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        source = args.source
+        if args.gains is not None:      # a scenario with a gain set: simulated from a scenario file
+            import ftibvs_jax as fj
+            p = Path(source)
+            if p.is_dir() or p.suffix == ".npz":
+                raise ValueError(f"--gains applies to a scenario (a name or .toml file), not to the recorded run "
+                                 f"{source}: give its scenario.toml to simulate it again with the gains")
+            sc, cfg, meta = fj.load(source)
+            source = Path(tmp) / f"{Path(str(args.source)).stem}.toml"
+            fj.dump(source, fj.with_gains(sc, args.gains), cfg, meta)
+        info = animate.animate(source, args.out, fps=args.fps, speed=args.speed, max_frames=args.max_frames,
+                               progress=True)
     print(f"wrote {info['path']} ({info['frames']} frames)")
     return 0
 
@@ -221,6 +232,7 @@ def main(argv=None) -> int:
     a.add_argument("--fps", type=int, default=20)
     a.add_argument("--speed", type=float, default=1.0, help="playback speed (simulated s per real s)")
     a.add_argument("--max-frames", dest="max_frames", type=int, default=None, help="cap on the number of frames")
+    a.add_argument("--gains", metavar="FILE", help="with a scenario source: replace its gains by " + GAINS_HELP)
     a.set_defaults(fn=cmd_animate)
     c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines (default: on Case I and Case II), "
                                        "or gain sets on one scenario (--gains)")

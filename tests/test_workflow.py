@@ -158,6 +158,22 @@ def test_compare_gain_sets(tmp_path, capsys):
     assert "one label per --gains" in capsys.readouterr().err
 
 
+def test_animate_takes_a_gain_set(tmp_path, monkeypatch):
+    from ftibvs_jax import animate
+    seen = {}
+
+    def fake(source, out, **kw):
+        seen["gains"] = fj.load(source)[0].gains
+        return {"path": str(out), "frames": 0}
+    monkeypatch.setattr(animate, "animate", fake)
+    (tmp_path / "g.json").write_text(json.dumps({"K2[0]": 1.5}))
+    assert cli.main(["animate", "case1", "--gains", str(tmp_path / "g.json"), "--out", str(tmp_path / "a.gif")]) == 0
+    assert seen["gains"].K2.tolist() == [1.5, 3.0]
+    (tmp_path / "run").mkdir()
+    assert cli.main(["animate", str(tmp_path / "run"), "--gains", str(tmp_path / "g.json"),
+                     "--out", str(tmp_path / "a.gif")]) == 2
+
+
 def test_gain_labels_default_to_the_file_or_run_folder(tmp_path):
     from ftibvs_jax.compare import gain_labels
     assert gain_labels(["runs/tune_a/tuned.json", "b.json", "x/b.json", "initial.json"]) == \

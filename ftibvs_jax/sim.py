@@ -91,8 +91,9 @@ class SimState:
 class Running:
     """Metrics accumulated over the instants while ok (metrics-only and full mode give
     the same values), returned grouped in a few vectors; read them by name with
-    ``Running.as_dict(T_c)``, ``Running.get`` or ``io.summary``. (Inside the scan they are carried as separate
-    scalars, ``init_running``: a [B, 12] carry with a short minor axis was slower.)
+    ``Running.as_dict(T_c)``, ``Running.get`` or ``io.summary``. (Inside the scan they are
+    carried as separate scalars, ``init_running``: a [B, 12] carry with a short minor axis
+    was slower.)
 
     mins [5] (metrics.MARGIN_NAMES): minima of the boundary margin
       min_s min(e_s - beta_sL, beta_sH - e_s) (px), the distance to the box (10) (px),
@@ -100,7 +101,9 @@ class Running:
     ints [12] (INT_KEYS): integrals over t of e_m^2, e_n^2, |e_m|, |e_n|, t|e_m|, t|e_n|,
       v_f^2 + omega_f^2, |du/dt|^2, and the smooth penalties exp(-margin/scale) of the
       boundary, FOV, leader and obstacle margins (PENALTY_SCALES);
-    peaks [2]: max |v_f|, |omega_f|; settle [2]: last time |e_s| exceeded beta_s_inf (s);
+    peaks [2]: max |v_f|, |omega_f|; settle [2]: t_k + T_c of the last ok instant with
+      |e_s| > beta_s_inf (s; raw: ``as_dict`` / ``metrics.settling_times`` turn "still
+      outside at the last ok instant" into inf);
     final_error [2]: e at the last ok instant (px); n_ok: number of ok instants.
     """
     mins: Array

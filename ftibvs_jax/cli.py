@@ -135,7 +135,6 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
         results[name] = (sc, res, s)
         lines.append(_line(name, s))
     if figures:  # Fig. 7a-style comparison: the obstacle-blind follower collides
-        plt = plotting._plt()
         sc2, r2, _ = results["case2"]
         _, rb, _ = results["case2_k1k2_0"]
         ax = plotting.phase_plane(r2.record, sc2, marks=(0, 10, 45, 80))
@@ -145,9 +144,7 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
         if k is not None:
             ax.plot(*rb.record["follower"][k, :2], "kx", ms=9, label="collision")
         ax.legend(fontsize=8)
-        ax.figure.tight_layout()
-        ax.figure.savefig(out / "case2_comparison.png", dpi=110)
-        plt.close(ax.figure)
+        plotting.save_figure(ax.figure, out / "case2_comparison.png")
     table = HEADER + "\n" + "\n".join(lines) + "\n"
     (out / "reproduce.md").write_text(table)
     print(table)
@@ -180,6 +177,7 @@ def cmd_compare(args):
 
 
 def main(argv=None) -> int:
+    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi (no matplotlib import)
     p = argparse.ArgumentParser(prog="ftibvs", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("simulate", help="simulate one scenario (a shipped name or a TOML file)")
@@ -190,11 +188,13 @@ def main(argv=None) -> int:
     s.add_argument("--control-period", dest="control_period", type=float, help="controller period T_c (s), a multiple of dt")
     s.add_argument("--dtype", choices=("float32", "float64"))
     s.add_argument("--no-figures", action="store_true")
+    add_figure_args(s)
     s.set_defaults(fn=cmd_simulate)
     r = sub.add_parser("reproduce", help="run the paper's scenarios and write every figure")
     r.add_argument("--out", required=True)
     r.add_argument("--dtype", choices=("float32", "float64"))
     r.add_argument("--no-figures", action="store_true")
+    add_figure_args(r)
     r.set_defaults(fn=cmd_reproduce)
     a = sub.add_parser("animate", help="animated replay (world + camera view) as GIF or MP4")
     a.add_argument("source", help="a run folder / trajectory.npz written by simulate, or a scenario name/file")
@@ -205,10 +205,12 @@ def main(argv=None) -> int:
     a.set_defaults(fn=cmd_animate)
     c = sub.add_parser("compare", help="compare the FTIBVSC with the baselines on Case I and Case II")
     c.add_argument("--out", required=True)
+    add_figure_args(c)
     c.set_defaults(fn=cmd_compare)
     from ftibvs_jax import design  # `ftibvs design` (boundary design, eq. (31) inverted)
     design.add_parser(sub)
     args = p.parse_args(argv)
+    use_figure_args(args)
     try:
         return args.fn(args)
     except (ValueError, RuntimeError) as exc:

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:red", "tab:gray")
+COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan", "tab:gray")  # red: leader
+STYLES = ("-", "--", "-.", ":")   # coinciding runs stay visible
 
 
 def run(cases=("case1", "case2"), names=None, duration=None) -> dict:
@@ -69,13 +70,17 @@ def figures(results, out_dir) -> list[str]:
             rec = res.record
             k = int(np.nonzero(rec["status"])[0][0]) + 1 if np.any(rec["status"]) else None
             rec = {kk: v[:k] for kk, v in rec.items()}
-            ax = plotting.phase_plane(rec, sc, marks=(), ax=ax, label=nm, color=COLORS[i % len(COLORS)],
-                                      show_leader=(i == 0))
+            col, ls = COLORS[i % len(COLORS)], STYLES[i % len(STYLES)]
+            ax = plotting.phase_plane(rec, sc, marks=(), ax=ax, label=nm, color=col, show_leader=(i == 0),
+                                      legend=None, ls=ls)
             if k is not None:
-                ax.plot(*rec["follower"][-1, :2], "x", color=COLORS[i % len(COLORS)], ms=9)
-            plotting.errors(rec, axes=axes_e, label=nm, color=COLORS[i % len(COLORS)], bounds=(nm == "ftibvsc"))
+                ax.plot(*rec["follower"][-1, :2], "x", color=col, ms=9, label="x: first event")
+            plotting.errors(rec, axes=axes_e, label=nm, color=col, bounds=(nm == "ftibvsc"), legend="outside",
+                            ls=ls)
         ax.set_title(f"{case}: trajectories (x = first event)", fontsize=10)
-        ax.legend(fontsize=7)
+        plotting.legend_outside(ax, fontsize=7)
+        plotting.legend_outside(axes_e[0], fontsize=7)
+        axes_e[0].set_title(f"{case}: errors (dashed black: the FTIBVSC's boundaries)", fontsize=10)
         for fig, stem in ((ax.figure, "trajectories"), (fig_e, "errors")):
             paths.append(plotting.save_figure(fig, out / f"{case}_{stem}.png"))
     return paths

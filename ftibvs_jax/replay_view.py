@@ -122,6 +122,8 @@ class View:
                 Line2D([], [], color=_C_LINE0, ls="--", label="Line 0"),
                 Line2D([], [], color=_C_LEFT, marker="o", ls="", alpha=0.6, label="left O1 (f1>0)"),
                 Line2D([], [], color=_C_RIGHT, marker="o", ls="", alpha=0.6, label="right O2 (f2>0)"),
+                Circle((0, 0), 1.0, fc="0.78", ec="0.35", lw=0.8, label="obstacle O_j"),
+                Circle((0, 0), 1.0, fc="0.6", ec="0.4", alpha=0.25, lw=1, label="safe circles r_l, r_f"),
             ], loc="upper left", fontsize=fs - 2, framealpha=0.7)
             self.wtext = add(axw.text(0.99, 0.01, "", transform=axw.transAxes, ha="right", va="bottom",
                                       fontsize=fs - 1, family="monospace",

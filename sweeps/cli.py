@@ -15,6 +15,7 @@ import sys
 
 
 def main(argv=None) -> int:
+    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
     ap.add_argument("spec", help="spec TOML path or shipped spec name")
     ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
@@ -22,6 +23,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-size", type=int, default=None, help="scenarios per chunk (default: the spec's)")
     ap.add_argument("--devices", type=int, default=None, help="CPU host devices (one per core)")
     ap.add_argument("--no-plots", action="store_true", help="skip the figures")
+    add_figure_args(ap)
     ap.add_argument("--no-progress", action="store_true", help="no progress line")
     ap.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
     ap.add_argument("--num-processes", type=int, default=None)
@@ -33,6 +35,7 @@ def main(argv=None) -> int:
                     help="comma-separated controller names to compare (one sub-sweep each in OUT/<name>); "
                          "default: the spec's `controllers` list, if any")
     a = ap.parse_args(argv)
+    use_figure_args(a)
     import jax
     if a.devices:
         jax.config.update("jax_num_cpu_devices", int(a.devices))

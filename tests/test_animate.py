@@ -158,3 +158,8 @@ def test_import_does_not_load_matplotlib():
     code = ("import sys, ftibvs_jax, ftibvs_jax.animate; "
             "assert not any(m.startswith('matplotlib') for m in sys.modules), 'matplotlib imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(Path(fj.__file__).parents[1]))
+
+
+def test_world_legend_names_obstacles_and_safe_circles(runs):
+    texts = A.frame_texts(runs["ok"], frame=0, fps=10, size=SMALL)
+    assert "obstacle O_j" in texts and "safe circles r_l, r_f" in texts

@@ -126,6 +126,7 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True) -> dic
 
 
 def main(argv=None) -> int:
+    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
                                  "through batched rollouts, with a CMA-ES baseline and an evaluation.")
     ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety)")
@@ -133,8 +134,10 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=None, help="override optimizer.iters")
     ap.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
     ap.add_argument("--no-figures", action="store_true")
+    add_figure_args(ap)
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     a = ap.parse_args(argv)
+    use_figure_args(a)
     try:
         result = run(a.config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
     except ValueError as exc:

@@ -95,31 +95,97 @@ def format_tables(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot_loss(grad_hist: dict | None, cma_hist: dict | None, path, rtol: float = 1e-3) -> str:
+    """loss.<format>: training loss against counted rollouts, gradient (Adam) and CMA-ES.
+
+    Left: the loss (log-log); the y axis spans the gradient's iterates and CMA-ES's best so
+    far, and CMA-ES generation means above it (a diverged population spikes by orders of
+    magnitude) are drawn as triangles on the top edge, the largest value written there.
+    Right: the excess of each method's best-so-far loss over CMA-ES's final loss, relative,
+    with the ``rtol`` line and the rollouts at which each method first comes within it (the
+    numbers ``tuning.cli.compare`` reports).
+    Args: the histories of ``read_log`` (``rollouts``, ``loss`` / ``best``, ``mean`` [K]); path.
+    """
+    from ftibvs_jax.plotting import pyplot, save_figure
+    from .cli import compare
+    plt = pyplot()
+    g = grad_hist if grad_hist is not None and len(grad_hist["loss"]) else None
+    c = cma_hist if cma_hist is not None and len(cma_hist["best"]) else None
+    two = g is not None and c is not None
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(11.0 if two else 6.0, 4.0), squeeze=False)
+    ax = axes[0, 0]
+    core = []
+    if g is not None:
+        gr, gl = np.asarray(g["rollouts"]), np.asarray(g["loss"])
+        ax.plot(gr, gl, "-o", ms=3, color="tab:blue", label="gradient (Adam): loss at iterate")
+        core.append(gl)
+    if c is not None:
+        cr, cb, cm = np.asarray(c["rollouts"]), np.asarray(c["best"]), np.asarray(c["mean"])
+        ax.plot(cr, cb, "-", color="tab:orange", label="CMA-ES: best so far")
+        core.append(cb)
+    vals = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in core]) if core else np.ones(1)
+    lo, hi = vals.min() / 1.15, vals.max() * 1.6
+    if c is not None:
+        ok = np.isfinite(cm) & (cm > 0)
+        ax.plot(cr[ok], np.minimum(cm[ok], hi), ":", color="tab:green", alpha=0.8, label="CMA-ES: generation mean")
+        off = ok & (cm > hi)
+        if off.any():
+            ax.plot(cr[off], np.full(off.sum(), hi), "^", color="tab:green", ms=5, clip_on=False,
+                    label=f"generation mean off scale ({int(off.sum())}; max {cm[off].max():.3g})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_ylim(lo, hi)
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 1.5, 2.0, 3.0, 5.0, 7.0)))
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("counted rollouts (gradient step = fwd+bwd wall-time ratio x B)")
+    ax.set_ylabel("training loss")
+    ax.set_title("training loss", fontsize=10)
+    below = dict(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=7)
+    ax.legend(**below)
+    ax.grid(alpha=0.3, which="both")
+    if two:
+        ax = axes[0, 1]
+        cmp = compare(g, {"history": c}, rtol)
+        target = cmp["cma_final_loss"]
+        floor = rtol / 30
+        for r, best, col, nm in ((gr, np.minimum.accumulate(gl), "tab:blue", "gradient (Adam)"),
+                                 (cr, cb, "tab:orange", "CMA-ES")):
+            ax.plot(r, np.maximum((best - target) / target, floor), "-", color=col, label=f"{nm}: best so far")
+        ax.axhline(rtol, color="k", ls="--", lw=0.9, label=f"{rtol:.1%} of CMA-ES's final loss")
+        for key, col, nm in (("grad_rollouts_to_cma_final_rtol", "tab:blue", "gradient"),
+                             ("cma_rollouts_to_cma_final_rtol", "tab:orange", "CMA-ES")):
+            if cmp[key] is not None:
+                ax.axvline(cmp[key], color=col, ls=":", lw=1.0)
+                ax.annotate(f"{nm}: {cmp[key]:,.0f}", (cmp[key], rtol), xytext=(4, 6), textcoords="offset points",
+                            fontsize=7, color=col, rotation=90, va="bottom")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_ylim(floor / 1.5, None)
+        ticks = [t for t in ax.get_yticks() if floor * 1.5 < t <= ax.get_ylim()[1]]
+        ax.set_yticks(ticks + [floor], [f"$10^{{{np.log10(t):.0f}}}$" for t in ticks] + ["0"])   # floor = reached
+        ax.set_ylim(floor / 1.5, None)
+        ax.set_xlabel("counted rollouts")
+        ax.set_ylabel("(best loss - CMA-ES final) / CMA-ES final")
+        ratio = cmp["fraction_rtol"]
+        ax.set_title(f"within {rtol:.1%} of CMA-ES's final loss {target:.4g}"
+                     + (f": rollout ratio {ratio:.2f}" if ratio is not None else ""), fontsize=10)
+        ax.legend(**below)
+        ax.grid(alpha=0.3, which="both")
+    return save_figure(fig, path, dpi=120)
+
+
 def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hist: dict | None = None) -> list:
-    """loss.png (cost vs counted rollouts), trajectories_<paper>.png and errors_<paper>.png."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """loss, trajectories_<paper> and errors_<paper> figures (``--format``, default png)."""
+    from ftibvs_jax import plotting
+    plt = plotting.pyplot()
 
     out = Path(out)
     files = []
     if grad_hist is not None or cma_hist is not None:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        if grad_hist is not None and len(grad_hist["loss"]):
-            ax.plot(grad_hist["rollouts"], grad_hist["loss"], "-o", ms=3, label="gradient (Adam): loss at iterate")
-        if cma_hist is not None and len(cma_hist["best"]):
-            ax.plot(cma_hist["rollouts"], cma_hist["best"], "-", label="CMA-ES: best so far")
-            ax.plot(cma_hist["rollouts"], cma_hist["mean"], ":", alpha=0.6, label="CMA-ES: generation mean")
-        ax.set_xscale("log")
-        ax.set_yscale("log")  # CMA-ES generation means spike by orders of magnitude
-        ax.set_xlabel("rollouts (a gradient step counted as fwd+bwd wall-time ratio x B)")
-        ax.set_ylabel("training loss")
-        ax.legend()
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / "loss.png", dpi=120)
-        plt.close(fig)
-        files.append(out / "loss.png")
+        files.append(Path(plot_loss(grad_hist, cma_hist, out / "loss.png")))
+    styles = ("-", "-.", ":", (0, (6, 2)))   # the betas are thin dashed
     for nm, sc, cfg in _paper_sets(prob):
         cfg = cfg.replace(record_every=max(1, int(round(0.05 / cfg.control_period))))
         recs = {}
@@ -130,31 +196,29 @@ def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hi
         fig, ax = plt.subplots(figsize=(6, 5))
         first = next(iter(recs.values()))
         ax.plot(first.record["leader"][:, 0], first.record["leader"][:, 1], "k-", lw=1, label="leader")
-        for label, r in recs.items():
-            ax.plot(r.record["follower"][:, 0], r.record["follower"][:, 1], "-", label=f"follower ({label}, {r.status_name})")
-        for c, rad in zip(np.asarray(sc.obstacles.centers), np.asarray(sc.obstacles.radii)):
-            ax.add_patch(plt.Circle(c, rad, color="gray", alpha=0.5))
+        for i, (label, r) in enumerate(recs.items()):
+            ax.plot(r.record["follower"][:, 0], r.record["follower"][:, 1], ls=styles[i % len(styles)],
+                    label=f"follower ({label}, {r.status_name})")
+        plotting.draw_obstacles(ax, sc, color="gray", alpha=0.5)
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / f"trajectories_{nm}.png", dpi=120)
-        plt.close(fig)
+        plotting.legend_outside(ax)
+        ax.set_title(f"{nm}: trajectories", fontsize=10)
+        files.append(Path(plotting.save_figure(fig, out / f"trajectories_{nm}.png", dpi=120)))
         fig, axs = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-        for label, r in recs.items():
+        for i, (label, r) in enumerate(recs.items()):
             t, e, b = r.record["t"], r.record["error"], r.record["beta"]
             for k, ax in enumerate(axs):
-                line, = ax.plot(t, e[:, k], label=label)
+                line, = ax.plot(t, e[:, k], ls=styles[i % len(styles)], lw=1.6, label=label)
                 ax.plot(t, b[:, 2 * k], "--", color=line.get_color(), lw=0.8)
                 ax.plot(t, b[:, 2 * k + 1], "--", color=line.get_color(), lw=0.8)
-        axs[0].set_ylabel("e_m (px)")
-        axs[1].set_ylabel("e_n (px)")
+        axs[0].set_ylabel("$e_m$ (px)")
+        axs[1].set_ylabel("$e_n$ (px)")
         axs[1].set_xlabel("t (s)")
-        axs[0].legend(fontsize=8)
-        axs[0].set_title(f"{nm}: errors (solid) and boundaries beta (dashed)")
-        fig.tight_layout()
-        fig.savefig(out / f"errors_{nm}.png", dpi=120)
-        plt.close(fig)
-        files += [out / f"trajectories_{nm}.png", out / f"errors_{nm}.png"]
+        for ax in axs:
+            ax.grid(alpha=0.3)
+        plotting.legend_outside(axs[0])
+        axs[0].set_title(rf"{nm}: errors (solid) and boundaries $\beta$ (thin dashed, same colour)", fontsize=10)
+        files.append(Path(plotting.save_figure(fig, out / f"errors_{nm}.png", dpi=120)))
     return files

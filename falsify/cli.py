@@ -34,7 +34,7 @@ def plot_comparison(traces, path, title="", causes=None):
         normalised exact margin per batch; ``found`` gives the causes).
       path: the file (its suffix follows ``--format``).
       causes: {method: {cause: count}} (default: counted from each trace's ``found``).
-    Left: confirmed failures (symlog: tens and hundreds side by side). Middle: failures by
+    Left: confirmed failures (log: units and hundreds side by side). Middle: failures by
     cause per method. Right: the worst normalised exact margin so far (0 = a failure), drawn
     only when it is not 0 from every method's first batch (it would be a flat line).
     Returns the path written.
@@ -55,14 +55,19 @@ def plot_comparison(traces, path, title="", causes=None):
     ax = ax[0]
     for k, tr in enumerate(traces):
         c = colors.get(tr.method, f"C{k}")
-        first = next((r for r, f in zip(tr.rollouts, tr.failures) if f > 0), None)
+        first = next(((r, f) for r, f in zip(tr.rollouts, tr.failures) if f > 0), None)
         lab = f"{tr.method}: {tr.failures[-1]} in {tr.rollouts[-1]:.0f} rollouts"
+        if tr.method == "random" and tr.rollouts[-1] > 0:   # one rollout per sample: the failure fraction
+            lab += f" ({tr.failures[-1] / tr.rollouts[-1]:.0%} of samples)"
         ax[0].step(tr.rollouts, tr.failures, where="post", color=c, label=lab)
         if first is not None:
-            ax[0].plot(first, 1, "o", color=c, ms=4)
+            ax[0].plot(*first, "o", color=c, ms=4)
         if informative:
             ax[2].step(tr.rollouts, tr.worst, where="post", color=c, label=tr.method)
-    ax[0].set_yscale("symlog", linthresh=10)
+    from matplotlib.ticker import StrMethodFormatter
+    ax[0].set_yscale("log")              # units and hundreds side by side; 0 lies below the axis
+    ax[0].set_ylim(0.7, max([1] + [tr.failures[-1] for tr in traces]) * 8)   # room for the legend
+    ax[0].yaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
     ax[0].set_xlabel("rollouts (gradient step = ratio x forward)")
     ax[0].set_ylabel("confirmed failures")
     ax[0].set_title("failures found (dot: the first)", fontsize=9)
@@ -74,11 +79,10 @@ def plot_comparison(traces, path, title="", causes=None):
         v = [m.get(cn, 0) for cn in names]
         bars = ax[1].barh(y + (k - (len(causes) - 1) / 2) * h, v, height=h, color=colors.get(method, f"C{k}"),
                           label=method)
-        ax[1].bar_label(bars, fontsize=6, padding=2)
+        ax[1].bar_label(bars, labels=[str(x) if x else "" for x in v], fontsize=7, padding=2)
     ax[1].set_yticks(y, names, fontsize=8)
     ax[1].invert_yaxis()
-    ax[1].set_xscale("symlog", linthresh=10)
-    ax[1].set_xlim(0, max([1] + [v for m in causes.values() for v in m.values()]) * 3)
+    ax[1].set_xlim(0, max([1] + [v for m in causes.values() for v in m.values()]) * 1.15)
     ax[1].set_xlabel("confirmed failures")
     ax[1].set_title("failures by cause", fontsize=9)
     ax[1].legend(fontsize=7, loc="lower right")

@@ -117,7 +117,7 @@ def save_figure(fig, path, dpi: float | None = None, fmt: str | None = None) -> 
     fmt = fmt or _OPTIONS["format"]
     dpi = _OPTIONS["dpi"] or dpi or DEFAULT_DPI
     p = figure_path(path, fmt)
-    if not fig.get_constrained_layout():
+    if fig.get_layout_engine() is None:   # a constrained-layout figure lays itself out
         fig.tight_layout()
     fig.savefig(p, dpi=dpi, format=fmt, bbox_inches="tight", pad_inches=0.05)
     pyplot().close(fig)
@@ -134,13 +134,19 @@ OBSTACLE_LABEL = "obstacle $O_j$"
 SAFE_LABEL = "safe circle ($r_l$, $r_f$)"
 
 
-def draw_obstacles(ax, sc, color="0.3", alpha=0.6, label=OBSTACLE_LABEL):
-    """The obstacles O_j of ``sc`` (centres [J, 2] m, radii [J] m) as filled discs; the first one
-    carries the legend ``label`` unless ``ax`` already has it (several runs on one axes)."""
+def draw_obstacles(ax, sc, color="0.3", alpha=0.6, label=OBSTACLE_LABEL, numbers=True):
+    """The obstacles O_j of ``sc`` (centres [J, 2] m, radii [J] m) as filled discs, numbered j
+    (the index in the scenario file) unless ``numbers`` is False; the first one carries the
+    legend ``label``. Nothing is drawn when ``ax`` has that label already (several runs of one
+    scenario on one axes)."""
     plt = pyplot()
-    lab = None if label in _labels(ax) else label
-    for c, r in zip(_np(sc.obstacles.centers).reshape(-1, 2), _np(sc.obstacles.radii).ravel()):
+    if label in _labels(ax):            # drawn by an earlier run on these axes
+        return
+    lab = label
+    for j, (c, r) in enumerate(zip(_np(sc.obstacles.centers).reshape(-1, 2), _np(sc.obstacles.radii).ravel())):
         ax.add_patch(plt.Circle(c, r, color=color, alpha=alpha, label=lab))
+        if numbers:
+            ax.text(c[0], c[1], str(j), ha="center", va="center", fontsize=6, color="w")
         lab = None
 
 
@@ -200,7 +206,14 @@ def phase_plane(rec: dict, sc, marks=(), ax=None, label="FTIBVSC", color="tab:bl
             safe = None
             ax.annotate("", xy=(P[0] + 0.8 * r * np.cos(P[2]), P[1] + 0.8 * r * np.sin(P[2])), xytext=P[:2],
                         arrowprops=dict(arrowstyle="->", color=col))
-        ax.text(L[k, 0], L[k, 1] + 1.2 * rl, f"{tm:g} s", fontsize=7, ha="center")
+        # the time label beside the leader's circle, off its path, on the side away from the
+        # follower (the left of the heading when the follower is straight behind)
+        n = np.array([-np.sin(L[k, 2]), np.cos(L[k, 2])])
+        lat = float(np.dot(F[k, :2] - L[k, :2], n))
+        u = (-1.0 if lat > 0.2 * rl else 1.0) * n
+        ax.annotate(f"{tm:g} s", L[k, :2] + rl * u, xytext=3 * u, textcoords="offset points", fontsize=7,
+                    ha="left" if u[0] > 0.4 else "right" if u[0] < -0.4 else "center",
+                    va="bottom" if u[1] > 0.4 else "top" if u[1] < -0.4 else "center")
     ax.set_aspect("equal", "datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

@@ -107,7 +107,7 @@ def failure_rate(x, idx, fail, column: str):
     ax.fill_between(x, ci[:, 0], ci[:, 1], alpha=0.3, label="Wilson 95 % interval")
     tr = blended_transform_factory(ax.transData, ax.transAxes)
     for xi, ni in zip(x, n):
-        ax.text(xi, 1.01, str(ni), transform=tr, ha="center", va="bottom", fontsize=6, rotation=90 if x.size > 8 else 0)
+        ax.text(xi, 1.01, str(ni), transform=tr, ha="center", va="bottom", fontsize=6, rotation=90 if x.size > 16 else 0)
     ax.text(1.01, 1.01, "n per bin", transform=ax.transAxes, ha="left", va="bottom", fontsize=6)
     ax.set_xlabel(_param_label(column))
     ax.set_ylabel("failure rate")

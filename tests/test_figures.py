@@ -167,6 +167,8 @@ def test_obstacles_and_safe_circles_have_legend_entries_once(case2):
     labels = _legend_labels(ax)
     assert labels.count(plotting.OBSTACLE_LABEL) == 1 and labels.count(plotting.SAFE_LABEL) == 1
     assert "follower $R_f$ (other)" in labels
+    nums = sorted(t.get_text() for t in ax.texts if t.get_text().isdigit())
+    assert nums == ["0", "1", "2", "3"] and len(ax.patches) == 4 + 5    # obstacles once; 2 + 2 + 1 safe circles
     plotting.pyplot().close(ax.figure)
     ax = plotting.phase_plane(rec, sc, marks=())            # no marks: no safe circle drawn, no entry
     assert plotting.SAFE_LABEL not in _legend_labels(ax) and plotting.OBSTACLE_LABEL in _legend_labels(ax)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan", "tab:gray")  # red: leader
-STYLES = ("-", "--", "-.", ":")   # coinciding runs stay visible
+STYLES = ("-", "--", "-.", ":", (0, (6, 2, 1, 2, 1, 2)), (0, (1, 3)), (0, (8, 3)))   # coinciding runs stay visible
 
 
 def run(cases=("case1", "case2"), names=None, duration=None) -> dict:

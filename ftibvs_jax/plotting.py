@@ -191,7 +191,7 @@ def phase_plane(rec: dict, sc, marks=(), ax=None, label="FTIBVSC", color="tab:bl
     L, F, t = _np(rec["leader"]), _np(rec["follower"]), _np(rec["t"])
     if show_leader:
         ax.plot(L[:, 0], L[:, 1], "r-", lw=1.5, label="leader $R_l$")
-    ax.plot(F[:, 0], F[:, 1], ls, color=color, lw=1.5, label=f"follower $R_f$ ({label})")
+    ax.plot(F[:, 0], F[:, 1], ls=ls, color=color, lw=1.5, label=f"follower $R_f$ ({label})")
     draw_obstacles(ax, sc)
     rl, rf = float(sc.robots.r_l), float(sc.robots.r_f)
     safe = None if SAFE_LABEL in _labels(ax) else SAFE_LABEL
@@ -222,22 +222,22 @@ def phase_plane(rec: dict, sc, marks=(), ax=None, label="FTIBVSC", color="tab:bl
     return ax
 
 
-def errors(rec: dict, axes=None, label="FTIBVSC", color="tab:blue", bounds=True, legend="upper right", ls="-"):
+def errors(rec: dict, axes=None, label="FTIBVSC", color="tab:blue", bounds=True, legend="outside", ls="-"):
     """e_m, e_n (px) with beta_sL, beta_sH and the centre line (beta_sL + beta_sH)/2.
 
     ``legend``: a matplotlib loc for one legend per axes, "outside" for one legend right of
     the top axes (the curves then carry ``label`` alone: the same entries serve both axes), or None.
     """
     plt = pyplot()
-    if axes is None:
-        _, axes = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True)
+    if axes is None:   # wider with the legend outside, so the axes keep the paper's proportions
+        _, axes = plt.subplots(2, 1, figsize=(8.2 if legend == "outside" else 6.4, 5.2), sharex=True)
     t, e, b = _np(rec["t"]), _np(rec["error"]), _np(rec["beta"])
     shared = legend == "outside"
     for i, (ax, s) in enumerate(zip(axes, "mn")):
-        ax.plot(t, e[:, i], ls, color=color, lw=1.3, label=label if shared else f"$e_{s}$ ({label})")
+        ax.plot(t, e[:, i], ls=ls, color=color, lw=1.3, label=label if shared else f"$e_{s}$ ({label})")
         if bounds:
             ax.plot(t, b[:, 2 * i], "k--", lw=0.9,
-                    label=r"boundaries $\beta_{sL}$, $\beta_{sH}$" if shared else rf"$\beta_{{{s}L}}$, $\beta_{{{s}H}}$")
+                    label=r"boundaries $\beta_{sL}$, $\beta_{sH}$ ($s$ = m, n)" if shared else rf"$\beta_{{{s}L}}$, $\beta_{{{s}H}}$")
             ax.plot(t, b[:, 2 * i + 1], "k--", lw=0.9)
             ax.plot(t, 0.5 * (b[:, 2 * i] + b[:, 2 * i + 1]), ":", color="0.5", lw=0.9, label="centre line")
         ax.set_ylabel(f"$e_{s}$ (px)")

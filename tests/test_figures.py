@@ -175,6 +175,26 @@ def test_obstacles_and_safe_circles_have_legend_entries_once(case2):
     plotting.pyplot().close(ax.figure)
 
 
+def _outside(fig):
+    """Every legend of ``fig`` lies right of its axes (asserted); returns how many there are."""
+    fig.canvas.draw()
+    n = 0
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is not None:
+            assert leg.get_window_extent().x0 >= ax.get_window_extent().x1, "the legend overlaps the axes"
+            n += 1
+    return n
+
+
+def test_error_plot_has_one_legend_outside_for_both_axes(case2):
+    _, _, rec = case2
+    axes = plotting.errors(rec)
+    assert _outside(axes[0].figure) == 1 and axes[1].get_legend() is None
+    assert _legend_labels(axes[0])[0] == "FTIBVSC"
+    plotting.pyplot().close(axes[0].figure)
+
+
 def test_compare_legends_lie_outside_the_axes(case2, tmp_path, captured):
     from ftibvs_jax import compare
     sc, cfg, rec = case2
@@ -183,14 +203,7 @@ def test_compare_legends_lie_outside_the_axes(case2, tmp_path, captured):
                      for nm, r in (("ftibvsc", rec), ("linear", rec), ("ibvs", ev))}}
     paths = compare.figures(res, tmp_path)
     assert [p.rsplit("/", 1)[1] for p in paths] == ["case2_trajectories.png", "case2_errors.png"]
-    for fig, _ in captured:
-        fig.canvas.draw()
-        for ax in fig.axes:
-            leg = ax.get_legend()
-            if leg is None:
-                continue
-            lb, ab = leg.get_window_extent(), ax.get_window_extent()
-            assert lb.x0 >= ab.x1, "the legend overlaps the axes"
+    assert [_outside(fig) for fig, _ in captured] == [1, 1]
     traj, err = captured[0][0].axes[0], captured[1][0].axes[0]
     labels = _legend_labels(traj)
     assert plotting.OBSTACLE_LABEL in labels and labels.count("x: first event") == 1

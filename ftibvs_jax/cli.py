@@ -145,7 +145,6 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
         results[name] = (sc, res, s)
         lines.append(_line(name, s))
     if figures:  # Fig. 7a-style comparison: the obstacle-blind follower collides
-        plt = plotting._plt()
         sc2, r2, _ = results["case2"]
         _, rb, _ = results["case2_k1k2_0"]
         ax = plotting.phase_plane(r2.record, sc2, marks=(0, 10, 45, 80))
@@ -155,9 +154,7 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
         if k is not None:
             ax.plot(*rb.record["follower"][k, :2], "kx", ms=9, label="collision")
         ax.legend(fontsize=8)
-        ax.figure.tight_layout()
-        ax.figure.savefig(out / "case2_comparison.png", dpi=110)
-        plt.close(ax.figure)
+        plotting.save_figure(ax.figure, out / "case2_comparison.png")
     table = HEADER + "\n" + "\n".join(lines) + "\n"
     (out / "reproduce.md").write_text(table)
     print(table)
@@ -206,6 +203,7 @@ GAINS_HELP = ("a gain set: tuned.json of ftibvs-tune (or its folder), a JSON {na
 
 def main(argv=None) -> int:
     from ftibvs_jax.study import add_version, run_main
+    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi (no matplotlib import)
     p = argparse.ArgumentParser(prog="ftibvs", description=__doc__)
     add_version(p)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -220,11 +218,13 @@ def main(argv=None) -> int:
     s.add_argument("--seed", type=int, help="seed of the sensor noise (scenarios with [sim] noise = true); "
                                             "default: the fixed default key")
     s.add_argument("--no-figures", action="store_true")
+    add_figure_args(s)
     s.set_defaults(fn=cmd_simulate)
     r = sub.add_parser("reproduce", help="run the paper's scenarios and write every figure")
     r.add_argument("--out", required=True)
     r.add_argument("--dtype", choices=("float32", "float64"))
     r.add_argument("--no-figures", action="store_true")
+    add_figure_args(r)
     r.set_defaults(fn=cmd_reproduce)
     a = sub.add_parser("animate", help="animated replay (world + camera view) as GIF or MP4")
     a.add_argument("source", help="a run folder / trajectory.npz written by simulate, or a scenario name/file")
@@ -245,10 +245,13 @@ def main(argv=None) -> int:
     c.add_argument("--label", action="append", metavar="NAME",
                    help="a label for each --gains, in order (default: the file's name or folder)")
     c.add_argument("--duration", type=float, help="simulated time (s)")
+    add_figure_args(c)
     c.set_defaults(fn=cmd_compare)
     from ftibvs_jax import design  # `ftibvs design` (boundary design, eq. (31) inverted)
     design.add_parser(sub)
     args = p.parse_args(argv)
+
+    use_figure_args(args)
 
     def body():
         try:

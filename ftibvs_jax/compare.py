@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:red", "tab:gray")
+COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan", "tab:gray")  # red: leader
+STYLES = ("-", "--", "-.", ":", (0, (6, 2, 1, 2, 1, 2)), (0, (1, 3)), (0, (8, 3)))   # coinciding runs stay visible
 
 
 def _case_name(case, meta) -> str:
@@ -123,14 +124,17 @@ def figures(results, out_dir) -> list[str]:
             rec = res.record
             k = int(np.nonzero(rec["status"])[0][0]) + 1 if np.any(rec["status"]) else None
             rec = {kk: v[:k] for kk, v in rec.items()}
-            ax = plotting.phase_plane(rec, sc, marks=(), ax=ax, label=nm, color=COLORS[i % len(COLORS)],
-                                      show_leader=(i == 0))
+            col, ls = COLORS[i % len(COLORS)], STYLES[i % len(STYLES)]
+            ax = plotting.phase_plane(rec, sc, marks=(), ax=ax, label=nm, color=col, show_leader=(i == 0),
+                                      legend=None, ls=ls)
             if k is not None:
-                ax.plot(*rec["follower"][-1, :2], "x", color=COLORS[i % len(COLORS)], ms=9)
-            # the boundaries of the first run only (the FTIBVSC, or the initial gains)
-            plotting.errors(rec, axes=axes_e, label=nm, color=COLORS[i % len(COLORS)], bounds=(i == 0))
+                ax.plot(*rec["follower"][-1, :2], "x", color=col, ms=9, label="x: first event")
+            plotting.errors(rec, axes=axes_e, label=nm, color=col, bounds=(i == 0), legend="outside",
+                            ls=ls)  # the boundaries of the first run only (the FTIBVSC, or the initial gains)
         ax.set_title(f"{case}: trajectories (x = first event)", fontsize=10)
-        ax.legend(fontsize=7)
+        plotting.legend_outside(ax, fontsize=7)
+        plotting.legend_outside(axes_e[0], fontsize=7)
+        axes_e[0].set_title(f"{case}: errors (dashed black: the first run's boundaries)", fontsize=10)
         for fig, stem in ((ax.figure, "trajectories"), (fig_e, "errors")):
             paths.append(plotting.save_figure(fig, out / f"{case}_{stem}.png"))
     return paths

@@ -225,6 +225,7 @@ def _bases_text(config) -> str:
 
 def main(argv=None) -> int:
     from ftibvs_jax.study import add_version, run_main
+    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
                                  "through batched rollouts, with a CMA-ES baseline and an evaluation.")
     add_version(ap)
@@ -238,8 +239,11 @@ def main(argv=None) -> int:
                     "seed + 1000)")
     ap.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
     ap.add_argument("--no-figures", action="store_true")
+    add_figure_args(ap)
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     a = ap.parse_args(argv)
+
+    use_figure_args(a)
 
     def body():
         config = with_overrides(a.config, a.duration, a.n, a.seed)

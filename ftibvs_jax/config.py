@@ -83,11 +83,13 @@ class SimConfig:
     ValueError naming ``sim.<field>`` and the allowed range.
 
     Attributes:
-      duration: simulated time (s), > 0; the rollout has ``n_control`` =
-        round(duration / control_period) control instants t_k = k * T_c.
+      duration: simulated time T (s), > 0 and a whole number K of control periods (a
+        duration such as 10.003 s at T_c = 0.01 s is refused, naming the nearest valid
+        ones, instead of being rounded); the rollout has ``n_control`` = K control
+        instants t_k = k * T_c, k = 0..K-1, and ends in the state at t = T (DESIGN 5).
       dt: RK4 step of both unicycles (s), >= DT_MIN = 1e-6.
       control_period: T_c (s), a whole multiple of dt, in CONTROL_PERIOD_RANGE
-        [1e-4, 1] s (1 Hz to 10 kHz).
+        [1e-4, 1] s (1 Hz to 10 kHz). With ``continuous`` it must equal dt.
       selection: obstacle selection rule, "window" (default) or "strict" (0 < lambda < 1).
       line0: "line" (the paper's infinite Line 0) or "segment" (distances to the
         leader-follower segment; DESIGN 6).
@@ -102,6 +104,11 @@ class SimConfig:
       delay: control delay in whole control periods (0 <= . < K).
       progress: print progress (instants done, rate) to stderr about once a second
         from inside the scan (for long single runs; host callback per block).
+      continuous: integrate the paper's continuous-time closed loop instead of sampling
+        it: the controller and its ODEs (17), (37), (38) are evaluated at every RK4
+        stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
+        step dt (DESIGN 5). Needs control_period = dt (events, metrics and the record
+        then run at every RK4 step), delay = 0 and noise = false.
 
     The horizon is limited by the scan's int32 counters: the instants the scan runs
     (``padded_instants``) times the RK4 substeps must not exceed MAX_STEPS = 2**31 - 1
@@ -120,15 +127,20 @@ class SimConfig:
     noise: bool = False
     delay: int = 0
     progress: bool = False
+    continuous: bool = False
 
     def __post_init__(self):
         # SimConfig is static (not a pytree), so eager checks here are safe. Values are
         # normalised to their Python type (np.float64 -> float, np.int64 -> int) so that a
         # config read from a file, built in code or replaced compares and hashes equal.
+        if not _is_bool(self.control_period) and isinstance(self.control_period, (int, float)) \
+                and self.control_period == 0:
+            raise ValueError("sim.control_period must be > 0 (s), got 0; for the continuous-time loop "
+                             "set sim.continuous = true with sim.control_period = sim.dt")
         for name in ("duration", "dt", "control_period"):
             _set(self, name, real(f"sim.{name}", getattr(self, name), lo=0.0, lo_open=True, unit="s"))
         _set(self, "smooth_sig", real("sim.smooth_sig", self.smooth_sig, lo=0.0))
-        for name in ("checkpoint", "noise", "progress"):
+        for name in ("checkpoint", "noise", "progress", "continuous"):
             _set(self, name, boolean(f"sim.{name}", getattr(self, name)))
         _set(self, "record_every", integer("sim.record_every", self.record_every, lo=0,
                                            what="control instants; 0 = metrics only"))
@@ -157,6 +169,23 @@ class SimConfig:
         if K < 1:
             raise ValueError(f"sim.duration must hold at least one control period "
                              f"({self.control_period} s), got {self.duration!r}")
+        whole = round(self.duration / self.control_period)
+        if abs(self.duration / self.control_period - whole) > 1e-9 * max(1.0, whole):
+            q = self.duration / self.control_period
+            near = [f"{k * self.control_period:.12g}" for k in (math.floor(q), math.ceil(q)) if k >= 1]
+            raise ValueError(f"sim.duration = {self.duration!r} s is not a whole number of control periods "
+                             f"(sim.control_period = {self.control_period:g} s; {q:.6g} periods): use "
+                             f"{' or '.join(near)} s")
+        if self.continuous:
+            if self.substeps != 1:
+                raise ValueError(f"sim.continuous = true integrates the closed loop by RK4 steps of sim.dt and "
+                                 f"checks events at every one: set sim.control_period = sim.dt; got "
+                                 f"control_period={self.control_period!r}, dt={self.dt!r}")
+            for name in ("delay", "noise"):
+                if getattr(self, name):
+                    raise ValueError(f"sim.{name} is not available with sim.continuous = true (the continuous-time "
+                                     f"law has no sampling to delay or noisy samples); set sim.{name} = "
+                                     f"{0 if name == 'delay' else 'false'} or sim.continuous = false")
         if self.record_every > K:
             raise ValueError(f"sim.record_every = {self.record_every} exceeds the number of control "
                              f"instants K = {K} (duration / control_period); use 1 <= record_every <= {K}, "
@@ -185,7 +214,7 @@ class SimConfig:
 
     @property
     def n_control(self) -> int:
-        """Number of control instants K = round(duration / T_c)."""
+        """Number of control instants K = duration / T_c (a whole number, checked)."""
         return int(round(self.duration / self.control_period))
 
     def replace(self, **kw) -> "SimConfig":

@@ -7,7 +7,10 @@ so they can be vmapped and differentiated) with
   ``control(obs, internal, scenario, config) -> (v_f, omega_f, internal', aux)``,
 where ``obs`` holds only what the robot senses (pixel, theta_lf, LiDAR readings;
 never the true state) and ``internal'`` is the internal state one control period
-later (explicit Euler over T_c, DESIGN 3). ``aux`` is a dict with the keys of
+later (explicit Euler over T_c, DESIGN 5). A controller with internal state also
+implements ``rates(obs, internal, scenario, config) -> (v_f, omega_f, d internal/dt, aux)``
+for the continuous-time mode (``SimConfig.continuous``); one without (an empty pytree)
+needs only ``control``. ``aux`` is a dict with the keys of
 ``AUX_KEYS`` (what the record and the events read).
 """
 from __future__ import annotations
@@ -108,6 +111,23 @@ class FTIBVSC:
                             vartheta_hat=jnp.zeros_like(r.vartheta_hat0) if self.no_observer else r.vartheta_hat0)
 
     def control(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig):
+        """(v_f, omega_f, internal one control period later, aux): ``rates`` followed by one
+        explicit Euler step of length T_c (the sampled-data loop, DESIGN 5)."""
+        return self._law(obs, st, sc, cfg, cfg.control_period)
+
+    def rates(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig):
+        """The law and the time derivative of its internal state at one instant.
+
+        Returns (v_f (m/s), omega_f (rad/s) of (36), rate, aux) where ``rate`` is an
+        FTState holding d/dt of each leaf: the projected boundary rates (17), h_hat_dot
+        (37) and vartheta_hat_dot (38). The continuous-time mode (DESIGN 5) integrates
+        it jointly with the plant by RK4; ``control`` takes one Euler step of it.
+        """
+        return self._law(obs, st, sc, cfg, None)
+
+    def _law(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig, T):
+        # T: the Euler step (s) of ``control``, or None for the rates themselves. (One body
+        # for both, in this order, so the sampled-data program is the one traced before.)
         cam, bd, gn = sc.camera_model, sc.boundary, sc.gains
         beta = st.betas
         if obs.lidar is None or self.no_obstacles:
@@ -161,10 +181,12 @@ class FTIBVSC:
             hdot = jnp.zeros_like(hdot)
         if self.no_observer:
             vdot = jnp.zeros_like(vdot)
-        T = cfg.control_period
-        new = FTState.make([b + T * r for b, r in zip(beta, bdot)], h_hat=st.h_hat + T * hdot,
-                           vartheta_hat=vh + T * vdot)
+        if T is None:
+            out = FTState(*bdot, h_hat=hdot, vartheta_hat=vdot)
+        else:
+            out = FTState.make([b + T * r for b, r in zip(beta, bdot)], h_hat=st.h_hat + T * hdot,
+                               vartheta_hat=vh + T * vdot)
         aux = {"beta": st.beta, "mu": jnp.stack(mu_), "eta": jnp.stack([eta_m, eta_n]),
                "f": jnp.stack([act.f1, act.f2]), "sel": jnp.stack([act.idx1, act.idx2]),
                "h_hat": st.h_hat, "vartheta_hat": vh}
-        return v_f, w_f, new, aux
+        return v_f, w_f, out, aux

@@ -1,4 +1,5 @@
-"""Unicycle kinematics (1)-(3) and the RK4 step with held inputs (DESIGN 3).
+"""Unicycle kinematics (1)-(3), the RK4 step with held inputs (DESIGN 5), and the stage
+helpers of the continuous-time RK4 (inputs evaluated at every stage).
 
 A pose is carried as (x, y, theta, cos theta, sin theta): the (cos, sin) pair is
 advanced by exact rotations so the hot loop needs no sin/cos of the heading;
@@ -83,3 +84,32 @@ def rk4_leader(p: Pose, leader: Leader, t, dt) -> Pose:
     v2, w2 = leader_inputs(leader, t + 0.5 * dt)
     v4, w4 = leader_inputs(leader, t + dt)
     return _rk4_increments(p, v1, v2, v4, w1, w2, w4, dt)
+
+
+# --------------------------------------------------------------------------- continuous-time RK4
+# The continuous-time mode (DESIGN 5) evaluates the inputs at every RK4 stage from the
+# stage state itself, so the stage inputs are not known in advance: the step is built
+# stage by stage from the rates k_i = (v_i cos th_i, v_i sin th_i, omega_i).
+
+def pose_stage(p: Pose, kx, ky, kw, h) -> Pose:
+    """p + h (kx, ky, kw): an RK4 stage state of (1)-(3) from the base pose ``p`` and the
+    rate (kx, ky, kw) (m/s, m/s, rad/s) of the previous stage; the heading pair is rotated
+    by h kw (exactly, as in ``rk4_held``)."""
+    c, s = rotate(p.c, p.s, *cos_sin(h * kw))
+    return Pose(p.x + h * kx, p.y + h * ky, p.th + h * kw, c, s)
+
+
+def pose_rate(p: Pose, v, w):
+    """(x_dot, y_dot, theta_dot) of (1)-(3) at the pose p with inputs (v, omega)."""
+    return v * p.c, v * p.s, w
+
+
+def rk4_combine(p: Pose, k1, k2, k3, k4, dt) -> Pose:
+    """The RK4 step p + dt/6 (k1 + 2 k2 + 2 k3 + k4) of (1)-(3) from the four stage rates
+    (each an (x_dot, y_dot, theta_dot) triple of ``pose_rate``)."""
+    x = p.x + dt / 6.0 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+    y = p.y + dt / 6.0 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+    dth = dt / 6.0 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+    c, s = rotate(p.c, p.s, *cos_sin(dth))
+    r = 1.5 - 0.5 * (c * c + s * s)  # as in _rk4_increments
+    return Pose(x, y, p.th + dth, c * r, s * r)

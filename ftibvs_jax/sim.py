@@ -47,7 +47,8 @@ from ._types import Array, pytree_dataclass
 from .camera import body_frame, project
 from .config import SimConfig
 from .controller import FTIBVSC, Observation
-from .kinematics import Pose, pose_from_array, rk4_held, rk4_leader
+from .kinematics import (Pose, leader_inputs, pose_from_array, pose_rate, pose_stage, rk4_combine, rk4_held,
+                         rk4_leader)
 from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, PENALTY_CAP, PENALTY_SCALES, rms_error
 from .obstacles import Lidar, lidar
 from .params import Scenario
@@ -212,6 +213,73 @@ def _all_finite(tree):
     return jnp.isfinite(total)
 
 
+def controller_rates(controller, obs, internal, sc: Scenario, cfg: SimConfig):
+    """(v_f, omega_f, d internal/dt, aux) of a controller at one instant, for the
+    continuous-time mode: its ``rates`` method, or for a controller without internal
+    state (an empty pytree, e.g. baselines.ClassicalIBVS) its ``control`` with a zero rate."""
+    if hasattr(controller, "rates"):
+        return controller.rates(obs, internal, sc, cfg)
+    if jax.tree_util.tree_leaves(internal):
+        raise ValueError(f"sim.continuous = true needs the controller's rates(obs, internal, scenario, config) "
+                         f"(the time derivative of its internal state); {type(controller).__name__} has none")
+    v, w, new, aux = controller.control(obs, internal, sc, cfg)
+    return v, w, new, aux
+
+
+def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfig, controller, ref):
+    """One RK4 step of length dt of the continuous-time closed loop (DESIGN 5): leader,
+    follower and the controller's internal state advance jointly, the sensors are read
+    and the law (controller_rates) evaluated at every stage.
+
+    stage1: (v_f, omega_f, internal rate) at t_k (already clipped; zero where ``bad``).
+    An event (DESIGN 4), a non-finite value or a command beyond CONTROL_RANGE at stage
+    2, 3 or 4 is returned as the step's event code (0 = none); the caller then ends the
+    scenario at t_k. A bad stage feeds the controller ``ref`` (no NaN in gradients).
+
+    Returns (leader Pose, follower Pose, internal state at t_k + dt, event code).
+    """
+    rb, dt = sc.robots, cfg.dt
+    L0, F0, z0 = st.leader, st.follower, st.ctrl
+    ks_L, ks_F, ks_z = [], [], []
+    v, w, zr = stage1
+    ev = jnp.asarray(0, jnp.int32)
+    tL = [t_k, t_k + 0.5 * dt, t_k + 0.5 * dt, t_k + dt]
+    for i in range(4):
+        if i > 0:
+            h = dt if i == 3 else 0.5 * dt
+            kL, kF, kz = ks_L[-1], ks_F[-1], ks_z[-1]
+            Lp, Fp = pose_stage(L0, *kL, h), pose_stage(F0, *kF, h)
+            zp = jax.tree_util.tree_map(lambda a, r: a + h * r, z0, kz)
+            obs, tr = _sense(st.replace(leader=Lp, follower=Fp), sc, cfg, None)
+            code = _event(tr, _margins(tr, _beta_of(zp), sc))
+            sbad = bad | (code != 0) | (ev != 0)
+            obs_c = _materialize_floats(_where(sbad, ref[0], obs))
+            v, w, zr, _ = controller_rates(controller, obs_c, _where(sbad, ref[1], zp), sc, cfg)
+            v, w, zr = _materialize_floats((v, w, zr))
+            in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
+            code = jnp.where(code != 0, code, jnp.where(_all_finite((v, w, zr)),
+                                                        jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
+            ev = jnp.where(ev != 0, ev, jnp.where(bad, 0, code))
+            ok = ~bad & (ev == 0)
+            v = jnp.where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
+            w = jnp.where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
+            zr = jax.tree_util.tree_map(lambda r: jnp.where(ok, r, 0.0), zr)
+            Fbase = Fp
+            Lbase = Lp
+        else:
+            Fbase, Lbase = F0, L0
+            zr = jax.tree_util.tree_map(lambda r: jnp.where(bad, 0.0, r), zr)
+        vl, wl = leader_inputs(sc.leader, tL[i])
+        ks_L.append(pose_rate(Lbase, vl, wl))
+        ks_F.append(pose_rate(Fbase, v, w))
+        ks_z.append(zr)
+    newL = rk4_combine(L0, *ks_L, dt)
+    newF = rk4_combine(F0, *ks_F, dt)
+    new_z = jax.tree_util.tree_map(lambda a, r1, r2, r3, r4: a + dt / 6.0 * (r1 + 2.0 * (r2 + r3) + r4),
+                                   z0, *ks_z)
+    return newL, newF, new_z, ev
+
+
 def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None) -> SimState:
     """The state at t = 0 (jit/vmap-able; validation is ``validate_scenario``)."""
     dt = sc.robots.h.dtype
@@ -266,7 +334,10 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     bad = ~alive | (ev != 0)
     obs_c = _materialize_floats(_where(bad, ref[0], obs))
     int_c = _where(bad, ref[1], st.ctrl)
-    v, w, new_int, aux = controller.control(obs_c, int_c, sc, cfg)
+    if cfg.continuous:   # new_int is the rate of the internal state at t_k (RK4 stage 1)
+        v, w, new_int, aux = controller_rates(controller, obs_c, int_c, sc, cfg)
+    else:
+        v, w, new_int, aux = controller.control(obs_c, int_c, sc, cfg)
     v, w, new_int = _materialize_floats((v, w, new_int))
     # A finite but absurd command (near det G = 0 the law asks for 1e16 m/s) would make
     # the RK4 step overflow; it is an event of its own, before anything is integrated.
@@ -293,7 +364,12 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
         tau = (i0 + j).astype(t_k.dtype) * dt
         return rk4_leader(Lp, sc.leader, tau, dt), rk4_held(Fp, va, wa, dt)
 
-    if S == 1:
+    if cfg.continuous:
+        newL, newF, new_int, ev_stage = _rk4_closed_loop(st, (va, wa, new_int), ~go, t_k, sc, cfg, controller, ref)
+        ev = jnp.where(ev != 0, ev, ev_stage)
+        go = alive & (ev == 0)
+        ev = jnp.where(go & ~_all_finite(new_int), NONFINITE, ev)
+    elif S == 1:
         newL, newF = sub(0, (st.leader, st.follower))
     else:
         newL, newF = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower))

@@ -10,7 +10,7 @@ import numpy as np
 
 from .config import SimConfig, _short
 from .params import Scenario, check_shapes
-from .sim import DEFAULT_CONTROLLER, STATUS_NAMES, Running, SimState, rollout
+from .sim import DEFAULT_CONTROLLER, STATUS_NAMES, Running, SimState, final_instant, rollout
 from .validation import validate_batch, validate_scenario
 
 
@@ -20,13 +20,16 @@ class Result:
 
     final: the SimState after the last instant; metrics: the Running metrics;
     record: dict of [.., R, ...] arrays (see ``rollout``) or None; status: int code(s);
-    event_time: time (s) of the first event, nan if none.
+    event_time: time (s) of the first event, nan if none; final_instant: the final state
+    as a record row (``sim.final_instant``: the state at t = duration, or the frozen state
+    at the event), also in metrics-only runs.
     """
     final: SimState
     metrics: Running
     record: dict | None
     status: Any
     event_time: Any
+    final_instant: dict | None = None
 
     @property
     def status_name(self):
@@ -50,6 +53,11 @@ def _to_result(out) -> Result:
     rec = None if rec is None else {k: np.asarray(v) for k, v in rec.items()}
     return Result(final=st, metrics=run, record=rec, status=np.asarray(st.status),
                   event_time=np.asarray(st.event_time))
+
+
+def _with_final(res: Result, sc, cfg) -> Result:
+    res.final_instant = {k: np.asarray(v) for k, v in final_instant(res.final, sc, cfg).items()}
+    return res
 
 
 def _check_cfg(cfg) -> None:
@@ -121,7 +129,7 @@ def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=No
         key = _check_key(key, None)
     if validate:
         validate_scenario(sc, cfg, controller)
-    return _to_result(_single(sc, cfg, controller, key))
+    return _with_final(_to_result(_single(sc, cfg, controller, key)), sc, cfg)
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
@@ -163,4 +171,4 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
         keys = jnp.zeros((B, 2), jnp.uint32)
     else:
         keys = _check_key(keys, B)
-    return _to_result(_batched(sc, cfg, controller, keys))
+    return _with_final(_to_result(_batched(sc, cfg, controller, keys)), sc, cfg)

@@ -38,7 +38,8 @@ def json_number(x):
 
 def summary(res, cfg, meta=None, wall_time=None) -> dict:
     """A JSON-able summary of one Result: status, first event, metrics by name (units in
-    ``metrics.UNITS``)."""
+    ``metrics.UNITS``), the final instant (``sim.final_instant``: the state at t = duration,
+    which the trajectory's rows t_k < duration do not hold)."""
     st = int(np.asarray(res.status))
     m = res.metrics
     v = metrics.named(m, cfg.control_period)    # JAX arrays: computed in the run's dtype
@@ -56,6 +57,10 @@ def summary(res, cfg, meta=None, wall_time=None) -> dict:
         "ok_instants": int(np.asarray(m.n_ok)),
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
     }
+    fin = getattr(res, "final_instant", None)
+    if fin is not None:   # the state at t = duration (or at the event): the record stops before it
+        out["final_instant"] = {k: (int(v) if k == "status" else n(v) if np.ndim(v) == 0 else [n(x) for x in v])
+                                for k, v in fin.items()}
     if wall_time is not None:
         out["wall_time_s"] = round(wall_time, 3)
     return out

@@ -104,12 +104,10 @@ def pose_rate(p: Pose, v, w):
     return v * p.c, v * p.s, w
 
 
-def rk4_combine(p: Pose, k1, k2, k3, k4, dt) -> Pose:
-    """The RK4 step p + dt/6 (k1 + 2 k2 + 2 k3 + k4) of (1)-(3) from the four stage rates
-    (each an (x_dot, y_dot, theta_dot) triple of ``pose_rate``)."""
-    x = p.x + dt / 6.0 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-    y = p.y + dt / 6.0 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-    dth = dt / 6.0 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+def rk4_combine(p: Pose, ksum, dt) -> Pose:
+    """The RK4 step p + dt/6 ksum of (1)-(3), ksum = k1 + 2 k2 + 2 k3 + k4 the weighted sum
+    of the four stage rates (each an (x_dot, y_dot, theta_dot) triple of ``pose_rate``)."""
+    dth = dt / 6.0 * ksum[2]
     c, s = rotate(p.c, p.s, *cos_sin(dth))
     r = 1.5 - 0.5 * (c * c + s * s)  # as in _rk4_increments
-    return Pose(x, y, p.th + dth, c * r, s * r)
+    return Pose(p.x + dt / 6.0 * ksum[0], p.y + dt / 6.0 * ksum[1], p.th + dth, c * r, s * r)

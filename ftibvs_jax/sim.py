@@ -240,43 +240,44 @@ def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfi
     """
     rb, dt = sc.robots, cfg.dt
     L0, F0, z0 = st.leader, st.follower, st.ctrl
-    ks_L, ks_F, ks_z = [], [], []
+    tmap = jax.tree_util.tree_map
     v, w, zr = stage1
-    ev = jnp.asarray(0, jnp.int32)
-    tL = [t_k, t_k + 0.5 * dt, t_k + 0.5 * dt, t_k + dt]
-    for i in range(4):
-        if i > 0:
-            h = dt if i == 3 else 0.5 * dt
-            kL, kF, kz = ks_L[-1], ks_F[-1], ks_z[-1]
-            Lp, Fp = pose_stage(L0, *kL, h), pose_stage(F0, *kF, h)
-            zp = jax.tree_util.tree_map(lambda a, r: a + h * r, z0, kz)
-            obs, tr = _sense(st.replace(leader=Lp, follower=Fp), sc, cfg, None)
-            code = _event(tr, _margins(tr, _beta_of(zp), sc))
-            sbad = bad | (code != 0) | (ev != 0)
-            obs_c = _materialize_floats(_where(sbad, ref[0], obs))
-            v, w, zr, _ = controller_rates(controller, obs_c, _where(sbad, ref[1], zp), sc, cfg)
-            v, w, zr = _materialize_floats((v, w, zr))
-            in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
-            code = jnp.where(code != 0, code, jnp.where(_all_finite((v, w, zr)),
-                                                        jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
-            ev = jnp.where(ev != 0, ev, jnp.where(bad, 0, code))
-            ok = ~bad & (ev == 0)
-            v = jnp.where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
-            w = jnp.where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
-            zr = jax.tree_util.tree_map(lambda r: jnp.where(ok, r, 0.0), zr)
-            Fbase = Fp
-            Lbase = Lp
-        else:
-            Fbase, Lbase = F0, L0
-            zr = jax.tree_util.tree_map(lambda r: jnp.where(bad, 0.0, r), zr)
-        vl, wl = leader_inputs(sc.leader, tL[i])
-        ks_L.append(pose_rate(Lbase, vl, wl))
-        ks_F.append(pose_rate(Fbase, v, w))
-        ks_z.append(zr)
-    newL = rk4_combine(L0, *ks_L, dt)
-    newF = rk4_combine(F0, *ks_F, dt)
-    new_z = jax.tree_util.tree_map(lambda a, r1, r2, r3, r4: a + dt / 6.0 * (r1 + 2.0 * (r2 + r3) + r4),
-                                   z0, *ks_z)
+    zr = tmap(lambda r: jnp.where(bad, 0.0, r), zr)
+    vl, wl = leader_inputs(sc.leader, t_k)
+    k1 = (pose_rate(L0, vl, wl), pose_rate(F0, v, w), zr)
+
+    def stage(carry, xs):
+        # stage i = 2, 3, 4: the state base + h k_{i-1}, the law there, k_i; the weighted
+        # sum k1 + 2 k2 + 2 k3 + k4 accumulates in the carry. (A scan over the three stages
+        # traces the sensing and the law once: a quarter of the unrolled program to compile.)
+        (kL, kF, kz), acc, ev = carry
+        h, weight = xs
+        Lp, Fp = pose_stage(L0, *kL, h), pose_stage(F0, *kF, h)
+        zp = tmap(lambda a, r: a + h * r, z0, kz)
+        obs, tr = _sense(st.replace(leader=Lp, follower=Fp), sc, cfg, None)
+        code = _event(tr, _margins(tr, _beta_of(zp), sc))
+        sbad = bad | (code != 0) | (ev != 0)
+        obs_c = _materialize_floats(_where(sbad, ref[0], obs))
+        v, w, zr, _ = controller_rates(controller, obs_c, _where(sbad, ref[1], zp), sc, cfg)
+        v, w, zr = _materialize_floats((v, w, zr))
+        in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
+        code = jnp.where(code != 0, code, jnp.where(_all_finite((v, w, zr)),
+                                                    jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
+        ev = jnp.where(ev != 0, ev, jnp.where(bad, 0, code))
+        ok = ~bad & (ev == 0)
+        v = jnp.where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
+        w = jnp.where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
+        zr = tmap(lambda r: jnp.where(ok, r, 0.0), zr)
+        vl, wl = leader_inputs(sc.leader, t_k + h)
+        k = (pose_rate(Lp, vl, wl), pose_rate(Fp, v, w), zr)
+        acc = tmap(lambda a, b: a + weight * b, acc, k)
+        return (k, acc, ev), None
+
+    dtype = t_k.dtype
+    xs = (jnp.asarray([0.5 * dt, 0.5 * dt, dt], dtype), jnp.asarray([2.0, 2.0, 1.0], dtype))
+    (_, (sL, sF, sz), ev), _ = jax.lax.scan(stage, (k1, k1, jnp.asarray(0, jnp.int32)), xs)
+    newL, newF = rk4_combine(L0, sL, dt), rk4_combine(F0, sF, dt)
+    new_z = tmap(lambda a, r: a + dt / 6.0 * r, z0, sz)
     return newL, newF, new_z, ev
 
 
@@ -422,6 +423,34 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     return new, run, rec
 
 
+FINAL_KEYS = ("t", "leader", "follower", "pixel", "error", "beta", "h_hat", "vartheta_hat", "status")
+
+
+def final_instant(st: SimState, sc: Scenario, cfg: SimConfig) -> dict:
+    """The last state of a rollout as one record row (the record itself holds the instants
+    t_k, k < K, so the state at t = T is only here).
+
+    For an ok scenario it is the state at t = K T_c = duration; for one that had an event
+    the frozen state at the event instant (``event_time``). Keys (leading batch axes of
+    ``st`` kept): t [] (s), leader, follower [3] (x, y (m), theta (rad)), pixel, error [2]
+    (px, true pixel of the final pose), beta [4] (px; nan for a law without boundaries),
+    h_hat [] (m), vartheta_hat [] (1/s), status [].
+    """
+    L, F = st.leader, st.follower
+    x_pf, y_pf = body_frame(L.x, L.y, F.x, F.y, F.c, F.s)
+    m, n = project(x_pf, y_pf, sc.robots.h, sc.camera)
+    bd = sc.boundary
+    T = jnp.asarray(cfg.duration, L.x.dtype)
+    nan = jnp.full_like(L.x, jnp.nan)
+    c = st.ctrl
+    betas = c.betas if hasattr(c, "betas") else (nan,) * 4
+    return {"t": jnp.where(st.status == OK, T, st.event_time),
+            "leader": jnp.stack([L.x, L.y, L.th], axis=-1), "follower": jnp.stack([F.x, F.y, F.th], axis=-1),
+            "pixel": jnp.stack([m, n], axis=-1), "error": jnp.stack([m - bd.m_d, n - bd.n_d], axis=-1),
+            "beta": jnp.stack(betas, axis=-1), "h_hat": getattr(c, "h_hat", nan),
+            "vartheta_hat": getattr(c, "vartheta_hat", nan), "status": st.status}
+
+
 def _cast(sc: Scenario, dtype) -> Scenario:
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc)
 
@@ -445,7 +474,10 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     record_every = 0): t [R], leader [R,3], follower [R,3] (x, y, theta), pixel [R,2]
     (m, n), error [R,2], beta [R,4], control [R,2] (v_f, omega_f applied from t_k),
     h_hat [R], vartheta_hat [R], f [R,2] (f1, f2), sel [R,2] (selected obstacles, -1
-    none), status [R] (after the check at t_k).
+    none), status [R] (after the check at t_k). Row r is the instant t = r * record_every
+    * T_c; the last row is an instant before t = T (the state at t = T is the final
+    SimState, as a row: ``final_instant``). With ``cfg.continuous`` an instant is one RK4
+    step dt (= T_c) of the continuous-time loop (DESIGN 5).
     """
     _check_dtype(cfg)
     dtype = jnp.dtype(cfg.dtype)

@@ -181,7 +181,7 @@ def scenario_dicts(draw):
 
 CONFIGS = st.builds(
     fj.SimConfig,
-    duration=st.sampled_from([0.5, 1.0, 60.0, 123.456]),
+    duration=st.sampled_from([0.5, 1.0, 60.0, 123.4]),   # whole numbers of every control_period below
     dt=st.sampled_from([0.01]), control_period=st.sampled_from([0.01, 0.05, 0.1]),
     selection=st.sampled_from(["window", "strict"]), line0=st.sampled_from(["line", "segment"]),
     dtype=st.sampled_from(["float64", "float32"]), record_every=st.integers(0, 5),

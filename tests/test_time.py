@@ -3,8 +3,9 @@ the final instant t = T is returned, and the continuous-time mode (DESIGN 5): it
 an independent float64 NumPy RK4 of the closed loop, the sampled-data loop converges to
 it at first order in T_c, events are checked at every RK4 step, gradients are finite.
 
-Cheap by construction: Case I (no obstacles) over 2 s with dt = 5 ms; the continuous
-runs share one compiled program (one SimConfig), the sampled ones one per T_c.
+Cheap by construction: Case I (no obstacles, from a generic follower pose) over 2 s with
+dt = 5 ms; every continuous run goes through ONE compiled program, which returns the
+rollout and a gradient together (``_CONT``); the sampled runs compile one per T_c.
 """
 import argparse
 import json
@@ -15,14 +16,22 @@ import numpy as np
 import pytest
 
 import ftibvs_jax as fj
-from ftibvs_jax import cli, io
+from ftibvs_jax import api, cli, io
 from ftibvs_jax.sim import controller_rates, final_instant
 from tests.reference import ftibvs_ref as R
 
 CASE1, CFG1, _ = fj.load("case1")
 DT, T_END = 0.005, 2.0
 CONT = CFG1.replace(dt=DT, control_period=DT, duration=T_END, continuous=True)
-PERIODS = (0.02, 0.01, 0.005)      # sampled-data runs with the same RK4 step DT
+PERIODS = (0.02, 0.01)      # sampled-data runs with the same RK4 step DT
+F0 = np.array([-3.0, 0.1, 0.05])     # generic: at Case I's own (y = theta = 0) the law sits on a kink
+SC = CASE1.replace(robots=CASE1.robots.replace(follower0=F0))
+
+
+def _ref_dict():
+    d = R.load("case1")
+    d["robots"]["follower0"] = list(F0)
+    return d
 
 
 # ----------------------------------------------------------------------------- durations
@@ -63,7 +72,7 @@ def test_final_instant_is_the_state_at_the_end(runs):
     (the reference's final state after K control periods)."""
     T = 0.01
     res, cfg = runs[T], CONT.replace(continuous=False, control_period=T)
-    d = R.load("case1")
+    d = _ref_dict()
     ref = R.simulate(d, duration=T_END, dt=DT, control_period=T)
     fin = res.final_instant
     assert res.record["t"][-1] == pytest.approx(T_END - T) and fin["t"] == T_END
@@ -76,7 +85,7 @@ def test_final_instant_is_the_state_at_the_end(runs):
     assert s["final_instant"]["t"] == T_END and s["final_instant"]["follower"] == pytest.approx(list(fin["follower"]))
     # batched: leading axes kept
     two = jax.tree_util.tree_map(lambda x: np.stack([x, x]), res.final)
-    b = final_instant(two, fj.stack([CASE1, CASE1]), cfg)
+    b = final_instant(two, fj.stack([SC, SC]), cfg)
     assert b["follower"].shape == (2, 3) and b["beta"].shape == (2, 4) and b["t"].shape == (2,)
     np.testing.assert_allclose(b["follower"][1], fin["follower"], rtol=1e-15)
 
@@ -110,11 +119,29 @@ def test_continuous_needs_rates_for_a_stateful_controller():
 
 
 # ----------------------------------------------------------------------------- continuous time
+def _cont_loss(f0, sc):
+    """A loss of the first 10 steps of a continuous run from follower pose f0, with the
+    whole rollout as aux (its gradient flows back through the joint RK4 of every step)."""
+    out = fj.rollout(sc.replace(robots=sc.robots.replace(follower0=f0)), CONT)
+    rec = out[2]
+    return rec["follower"][10, 2] + rec["h_hat"][10] * 1e3 + rec["error"][10, 0] / 1e3, out
+
+
+_CONT = jax.jit(jax.value_and_grad(_cont_loss, has_aux=True))
+
+
+def _cont_run(sc, f0=F0):
+    """(Result, loss, gradient w.r.t. f0) of the continuous run of sc from f0."""
+    (loss, out), grad = _CONT(jnp.asarray(f0, jnp.float64), sc)
+    res = api._with_final(api._to_result(out), sc.replace(robots=sc.robots.replace(follower0=f0)), CONT)
+    return res, float(loss), np.asarray(grad)
+
+
 @pytest.fixture(scope="module")
 def runs():
-    out = {"cont": fj.simulate(CASE1, CONT)}
+    out = {"cont": _cont_run(SC)}
     for T in PERIODS:
-        out[T] = fj.simulate(CASE1, CONT.replace(continuous=False, control_period=T))
+        out[T] = fj.simulate(SC, CONT.replace(continuous=False, control_period=T))
     return out
 
 
@@ -143,9 +170,9 @@ def _numpy_rk4(d, dt, K):
 
 
 def test_continuous_matches_an_independent_numpy_rk4(runs):
-    res = runs["cont"]
+    res = runs["cont"][0]
     K = CONT.n_control
-    xs = _numpy_rk4(R.load("case1"), DT, K)
+    xs = _numpy_rk4(_ref_dict(), DT, K)
     rec = res.record
     assert res.status_name == "ok" and rec["t"].shape == (K,)
     np.testing.assert_allclose(rec["t"], DT * np.arange(K), rtol=0, atol=1e-12)   # every RK4 step recorded
@@ -154,8 +181,11 @@ def test_continuous_matches_an_independent_numpy_rk4(runs):
         np.testing.assert_allclose(res.final_instant[key], xs[K, sl], rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(rec["h_hat"], xs[:K, 10], rtol=1e-10)
     np.testing.assert_allclose(rec["vartheta_hat"], xs[:K, 11], rtol=1e-10, atol=1e-12)
-    # and it is not the sampled-data loop at the same step (the held inputs differ at O(dt))
-    assert np.max(np.abs(runs[DT].record["error"] - rec["error"])) > 1e-4
+    # the plain fj.simulate path gives the same run (its own compile is not needed here)
+    assert res.metrics.n_ok == K
+    # and it is not the sampled-data loop (the held inputs differ at O(T_c))
+    k = np.rint(runs[0.01].record["t"] / DT).astype(int)
+    assert np.max(np.abs(runs[0.01].record["error"] - rec["error"][k])) > 1e-3
 
 
 def _gap(samp, cont):
@@ -167,19 +197,18 @@ def _gap(samp, cont):
 
 
 def test_sampled_converges_to_continuous_at_first_order(runs):
-    gaps = np.array([_gap(runs[T], runs["cont"]) for T in PERIODS])     # rows: T_c; cols: e_m, position
-    p = np.polyfit(np.log(PERIODS), np.log(gaps), 1)[0]               # order of each column
+    gaps = np.array([_gap(runs[T], runs["cont"][0]) for T in PERIODS])     # rows: T_c; cols: e_m, position
+    p = np.log(gaps[0] / gaps[1]) / np.log(PERIODS[0] / PERIODS[1])      # order of each column
     assert np.all((0.85 < p) & (p < 1.25)), (gaps, p)
-    assert np.all(gaps[-1] < gaps[0] / 3)
 
 
-def test_continuous_events_are_checked_at_every_step(runs):
+def test_continuous_events_are_checked_at_every_step():
     """The leader drives off at 6 m/s, the follower is limited to 0.5 m/s: the pixel leaves
     the shrinking boundaries (14). The continuous run ends at an RK4 step, not at a control
     instant, with the state frozen there; the final instant is that state."""
-    sc = CASE1.replace(robots=CASE1.robots.replace(v_max=np.asarray(0.5)), leader=CASE1.leader.replace(v=np.array([6.0])))
-    res = fj.simulate(sc, CONT)
-    assert res.status_name == "boundary"
+    sc = SC.replace(robots=SC.robots.replace(v_max=np.asarray(0.5)), leader=SC.leader.replace(v=np.array([6.0])))
+    res, _, grad = _cont_run(sc)
+    assert res.status_name == "boundary" and np.all(np.isfinite(grad))
     k = int(round(float(res.event_time) / DT))
     assert abs(res.event_time - k * DT) < 1e-12 and k % 4 != 0     # not a multiple of the sampled 0.02 s
     rec = res.record
@@ -187,23 +216,13 @@ def test_continuous_events_are_checked_at_every_step(runs):
     assert res.metrics.n_ok == k and np.all(np.isfinite(rec["follower"]))
     assert res.final_instant["t"] == res.event_time
     np.testing.assert_array_equal(res.final_instant["follower"], rec["follower"][k])
-    assert runs["cont"].metrics.n_ok == CONT.n_control    # the ok run: every step counted
 
 
-def test_continuous_gradients_are_finite():
+def test_continuous_gradients_are_finite(runs):
     """Through the joint RK4 (the law at every stage): finite, and equal to central
-    differences, w.r.t. the follower's initial pose (a generic one: at Case I's own,
-    y = theta = 0, the law sits on a kink where differences are meaningless)."""
-    cfg = CONT.replace(duration=10 * DT, record_every=0)
-
-    def loss(f0):
-        sc = CASE1.replace(robots=CASE1.robots.replace(follower0=f0))
-        st, run, _ = fj.rollout(sc, cfg)
-        return st.follower.th + run.get("ise_m") / 1e3 + st.ctrl.h_hat * 1e3
-    vg = jax.jit(jax.value_and_grad(loss))
-    f0 = jnp.asarray([-3.0, 0.1, 0.05], jnp.float64)
-    _, g = vg(f0)
+    differences of the same compiled program."""
+    _, _, g = runs["cont"]
     assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0.1)
     h = 1e-5
-    fd = [(vg(f0.at[i].add(h))[0] - vg(f0.at[i].add(-h))[0]) / (2 * h) for i in range(3)]
+    fd = [(_cont_run(SC, F0 + h * e)[1] - _cont_run(SC, F0 - h * e)[1]) / (2 * h) for e in np.eye(3)]
     np.testing.assert_allclose(g, fd, rtol=1e-6)

@@ -1,10 +1,12 @@
 """Closed-loop rollout: SimState, sensing, events, one control step, lax.scan.
 
-Discretisation (DESIGN 3): at each control instant t_k = k T_c the sensors are
+Discretisation (DESIGN 5): at each control instant t_k = k T_c the sensors are
 read from the true state, the controller computes (v_f, omega_f) and its
 internal rates, the inputs are held while both unicycles take S = T_c/dt RK4
 steps (leader schedule at the stage times), and the controller's internal state
-takes one Euler step of T_c. Events (DESIGN 4) freeze a scenario at the first
+takes one Euler step of T_c. With ``SimConfig.continuous`` (T_c = dt) the plant and
+the internal state instead take one joint RK4 step with the sensors read and the law
+evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop. Events (DESIGN 4) freeze a scenario at the first
 one; a frozen or failing scenario feeds the controller its (valid) initial
 observation instead of its own, so no NaN/inf is ever computed, in values or in
 gradients, and the rest of a batch is untouched.

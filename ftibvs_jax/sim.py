@@ -6,8 +6,8 @@ internal rates, the inputs are held while both unicycles take S = T_c/dt RK4
 steps (leader schedule at the stage times), and the controller's internal state
 takes one Euler step of T_c. With ``SimConfig.continuous`` (T_c = dt) the plant and
 the internal state instead take one joint RK4 step with the sensors read and the law
-evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop. Events (DESIGN 4) freeze a scenario at the first
-one; a frozen or failing scenario feeds the controller its (valid) initial
+evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop.
+Events (DESIGN 4) freeze a scenario at the first one; a frozen or failing scenario feeds the controller its (valid) initial
 observation instead of its own, so no NaN/inf is ever computed, in values or in
 gradients, and the rest of a batch is untouched.
 
@@ -423,9 +423,6 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
            **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
            "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}
     return new, run, rec
-
-
-FINAL_KEYS = ("t", "leader", "follower", "pixel", "error", "beta", "h_hat", "vartheta_hat", "status")
 
 
 def final_instant(st: SimState, sc: Scenario, cfg: SimConfig) -> dict:

@@ -7,9 +7,9 @@ steps (leader schedule at the stage times), and the controller's internal state
 takes one Euler step of T_c. With ``SimConfig.continuous`` (T_c = dt) the plant and
 the internal state instead take one joint RK4 step with the sensors read and the law
 evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop.
-Events (DESIGN 4) freeze a scenario at the first one; a frozen or failing scenario feeds the controller its (valid) initial
-observation instead of its own, so no NaN/inf is ever computed, in values or in
-gradients, and the rest of a batch is untouched.
+Events (DESIGN 4) freeze a scenario at the first one; a frozen or failing scenario
+feeds the controller its (valid) initial observation instead of its own, so no NaN/inf
+is ever computed, in values or in gradients, and the rest of a batch is untouched.
 
 XLA:CPU rules (issue 10; found with ``benchmarks/hlo_fusions.py`` and
 ``../shared/tools/xla_cpu_profile.py``, guarded by tests/test_core_compiled.py). A vmapped

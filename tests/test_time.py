@@ -107,6 +107,18 @@ def test_rates_then_euler_is_control_exactly():
     assert any(float(r) != 0.0 for r in jax.tree_util.tree_leaves(rate))
 
 
+def test_a_stateless_controller_runs_continuous_without_rates():
+    """The classical IBVS has no internal state: its control is its rate function (zero rate)."""
+    from ftibvs_jax.baselines import ibvs
+    from ftibvs_jax.sim import _sense, init_state
+    ctl = ibvs()
+    st = init_state(CASE1, CFG1, ctl)
+    obs, _ = _sense(st, CASE1, CFG1, None)
+    v, w, rate, _ = controller_rates(ctl, obs, st.ctrl, CASE1, CONT)
+    v2, w2, _, _ = ctl.control(obs, st.ctrl, CASE1, CFG1)
+    assert rate == () and v == v2 and w == w2 and float(v) != 0.0
+
+
 def test_continuous_needs_rates_for_a_stateful_controller():
     class NoRates:
         def init(self, sc):

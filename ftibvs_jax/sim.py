@@ -251,7 +251,7 @@ def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfi
     def stage(carry, xs):
         # stage i = 2, 3, 4: the state base + h k_{i-1}, the law there, k_i; the weighted
         # sum k1 + 2 k2 + 2 k3 + k4 accumulates in the carry. (A scan over the three stages
-        # traces the sensing and the law once: a quarter of the unrolled program to compile.)
+        # traces the sensing and the law once instead of three times: less to compile.)
         (kL, kF, kz), acc, ev = carry
         h, weight = xs
         Lp, Fp = pose_stage(L0, *kL, h), pose_stage(F0, *kF, h)

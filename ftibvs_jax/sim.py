@@ -1,13 +1,15 @@
 """Closed-loop rollout: SimState, sensing, events, one control step, lax.scan.
 
-Discretisation (DESIGN 3): at each control instant t_k = k T_c the sensors are
+Discretisation (DESIGN 5): at each control instant t_k = k T_c the sensors are
 read from the true state, the controller computes (v_f, omega_f) and its
 internal rates, the inputs are held while both unicycles take S = T_c/dt RK4
 steps (leader schedule at the stage times), and the controller's internal state
-takes one Euler step of T_c. Events (DESIGN 4) freeze a scenario at the first
-one; a frozen or failing scenario feeds the controller its (valid) initial
-observation instead of its own, so no NaN/inf is ever computed, in values or in
-gradients, and the rest of a batch is untouched.
+takes one Euler step of T_c. With ``SimConfig.continuous`` (T_c = dt) the plant and
+the internal state instead take one joint RK4 step with the sensors read and the law
+evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop.
+Events (DESIGN 4) freeze a scenario at the first one; a frozen or failing scenario
+feeds the controller its (valid) initial observation instead of its own, so no NaN/inf
+is ever computed, in values or in gradients, and the rest of a batch is untouched.
 
 XLA:CPU rules (issue 10; found with ``benchmarks/hlo_fusions.py`` and
 ``../shared/tools/xla_cpu_profile.py``, guarded by tests/test_core_compiled.py). A vmapped
@@ -47,7 +49,8 @@ from ._types import Array, pytree_dataclass
 from .camera import body_frame, project
 from .config import SimConfig
 from .controller import FTIBVSC, Observation
-from .kinematics import Pose, pose_from_array, rk4_held, rk4_leader
+from .kinematics import (Pose, leader_inputs, pose_from_array, pose_rate, pose_stage, rk4_combine, rk4_held,
+                         rk4_leader)
 from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, PENALTY_CAP, PENALTY_SCALES, rms_error
 from .obstacles import Lidar, lidar
 from .params import Scenario
@@ -223,6 +226,74 @@ def _all_finite(tree):
     return jnp.isfinite(total)
 
 
+def controller_rates(controller, obs, internal, sc: Scenario, cfg: SimConfig):
+    """(v_f, omega_f, d internal/dt, aux) of a controller at one instant, for the
+    continuous-time mode: its ``rates`` method, or for a controller without internal
+    state (an empty pytree, e.g. baselines.ClassicalIBVS) its ``control`` with a zero rate."""
+    if hasattr(controller, "rates"):
+        return controller.rates(obs, internal, sc, cfg)
+    if jax.tree_util.tree_leaves(internal):
+        raise ValueError(f"sim.continuous = true needs the controller's rates(obs, internal, scenario, config) "
+                         f"(the time derivative of its internal state); {type(controller).__name__} has none")
+    v, w, new, aux = controller.control(obs, internal, sc, cfg)
+    return v, w, new, aux
+
+
+def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfig, controller, ref):
+    """One RK4 step of length dt of the continuous-time closed loop (DESIGN 5): leader,
+    follower and the controller's internal state advance jointly, the sensors are read
+    and the law (controller_rates) evaluated at every stage.
+
+    stage1: (v_f, omega_f, internal rate) at t_k (already clipped; zero where ``bad``).
+    An event (DESIGN 4), a non-finite value or a command beyond CONTROL_RANGE at stage
+    2, 3 or 4 is returned as the step's event code (0 = none); the caller then ends the
+    scenario at t_k. A bad stage feeds the controller ``ref`` (no NaN in gradients).
+
+    Returns (leader Pose, follower Pose, internal state at t_k + dt, event code).
+    """
+    rb, dt = sc.robots, cfg.dt
+    L0, F0, z0 = st.leader, st.follower, st.ctrl
+    tmap = jax.tree_util.tree_map
+    v, w, zr = stage1
+    zr = tmap(lambda r: jnp.where(bad, 0.0, r), zr)
+    vl, wl = leader_inputs(sc.leader, t_k)
+    k1 = (pose_rate(L0, vl, wl), pose_rate(F0, v, w), zr)
+
+    def stage(carry, xs):
+        # stage i = 2, 3, 4: the state base + h k_{i-1}, the law there, k_i; the weighted
+        # sum k1 + 2 k2 + 2 k3 + k4 accumulates in the carry. (A scan over the three stages
+        # traces the sensing and the law once instead of three times: less to compile.)
+        (kL, kF, kz), acc, ev = carry
+        h, weight = xs
+        Lp, Fp = pose_stage(L0, *kL, h), pose_stage(F0, *kF, h)
+        zp = tmap(lambda a, r: a + h * r, z0, kz)
+        obs, tr = _sense(st.replace(leader=Lp, follower=Fp), sc, cfg, None)
+        code = _event(tr, _margins(tr, _beta_of(zp), sc))
+        sbad = bad | (code != 0) | (ev != 0)
+        obs_c = _materialize_floats(_where(sbad, ref[0], obs))
+        v, w, zr, _ = controller_rates(controller, obs_c, _where(sbad, ref[1], zp), sc, cfg)
+        v, w, zr = _materialize_floats((v, w, zr))
+        in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
+        code = jnp.where(code != 0, code, jnp.where(_all_finite((v, w, zr)),
+                                                    jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
+        ev = jnp.where(ev != 0, ev, jnp.where(bad, 0, code))
+        ok = ~bad & (ev == 0)
+        v = jnp.where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
+        w = jnp.where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
+        zr = tmap(lambda r: jnp.where(ok, r, 0.0), zr)
+        vl, wl = leader_inputs(sc.leader, t_k + h)
+        k = (pose_rate(Lp, vl, wl), pose_rate(Fp, v, w), zr)
+        acc = tmap(lambda a, b: a + weight * b, acc, k)
+        return (k, acc, ev), None
+
+    dtype = t_k.dtype
+    xs = (jnp.asarray([0.5 * dt, 0.5 * dt, dt], dtype), jnp.asarray([2.0, 2.0, 1.0], dtype))
+    (_, (sL, sF, sz), ev), _ = jax.lax.scan(stage, (k1, k1, jnp.asarray(0, jnp.int32)), xs)
+    newL, newF = rk4_combine(L0, sL, dt), rk4_combine(F0, sF, dt)
+    new_z = tmap(lambda a, r: a + dt / 6.0 * r, z0, sz)
+    return newL, newF, new_z, ev
+
+
 def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None) -> SimState:
     """The state at t = 0 (jit/vmap-able; validation is ``validate_scenario``)."""
     dt = sc.robots.h.dtype
@@ -277,7 +348,10 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     bad = ~alive | (ev != 0)
     obs_c = _materialize_floats(_where(bad, ref[0], obs))
     int_c = _where(bad, ref[1], st.ctrl)
-    v, w, new_int, aux = controller.control(obs_c, int_c, sc, cfg)
+    if cfg.continuous:   # new_int is the rate of the internal state at t_k (RK4 stage 1)
+        v, w, new_int, aux = controller_rates(controller, obs_c, int_c, sc, cfg)
+    else:
+        v, w, new_int, aux = controller.control(obs_c, int_c, sc, cfg)
     v, w, new_int = _materialize_floats((v, w, new_int))
     # A finite but absurd command (near det G = 0 the law asks for 1e16 m/s) would make
     # the RK4 step overflow; it is an event of its own, before anything is integrated.
@@ -304,7 +378,12 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
         tau = (i0 + j).astype(t_k.dtype) * dt
         return rk4_leader(Lp, sc.leader, tau, dt), rk4_held(Fp, va, wa, dt)
 
-    if S == 1:
+    if cfg.continuous:
+        newL, newF, new_int, ev_stage = _rk4_closed_loop(st, (va, wa, new_int), ~go, t_k, sc, cfg, controller, ref)
+        ev = jnp.where(ev != 0, ev, ev_stage)
+        go = alive & (ev == 0)
+        ev = jnp.where(go & ~_all_finite(new_int), NONFINITE, ev)
+    elif S == 1:
         newL, newF = sub(0, (st.leader, st.follower))
     else:
         newL, newF = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower))
@@ -357,6 +436,31 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     return new, run, rec
 
 
+def final_instant(st: SimState, sc: Scenario, cfg: SimConfig) -> dict:
+    """The last state of a rollout as one record row (the record itself holds the instants
+    t_k, k < K, so the state at t = T is only here).
+
+    For an ok scenario it is the state at t = K T_c = duration; for one that had an event
+    the frozen state at the event instant (``event_time``). Keys (leading batch axes of
+    ``st`` kept): t [] (s), leader, follower [3] (x, y (m), theta (rad)), pixel, error [2]
+    (px, true pixel of the final pose), beta [4] (px; nan for a law without boundaries),
+    h_hat [] (m), vartheta_hat [] (1/s), status [].
+    """
+    L, F = st.leader, st.follower
+    x_pf, y_pf = body_frame(L.x, L.y, F.x, F.y, F.c, F.s)
+    m, n = project(x_pf, y_pf, sc.robots.h, sc.camera)
+    bd = sc.boundary
+    T = jnp.asarray(cfg.duration, L.x.dtype)
+    nan = jnp.full_like(L.x, jnp.nan)
+    c = st.ctrl
+    betas = c.betas if hasattr(c, "betas") else (nan,) * 4
+    return {"t": jnp.where(st.status == OK, T, st.event_time),
+            "leader": jnp.stack([L.x, L.y, L.th], axis=-1), "follower": jnp.stack([F.x, F.y, F.th], axis=-1),
+            "pixel": jnp.stack([m, n], axis=-1), "error": jnp.stack([m - bd.m_d, n - bd.n_d], axis=-1),
+            "beta": jnp.stack(betas, axis=-1), "h_hat": getattr(c, "h_hat", nan),
+            "vartheta_hat": getattr(c, "vartheta_hat", nan), "status": st.status}
+
+
 def _cast(sc: Scenario, dtype) -> Scenario:
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc)
 
@@ -380,7 +484,10 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     record_every = 0): t [R], leader [R,3], follower [R,3] (x, y, theta), pixel [R,2]
     (m, n), error [R,2], beta [R,4], control [R,2] (v_f, omega_f applied from t_k),
     h_hat [R], vartheta_hat [R], f [R,2] (f1, f2), sel [R,2] (selected obstacles, -1
-    none), status [R] (after the check at t_k).
+    none), status [R] (after the check at t_k). Row r is the instant t = r * record_every
+    * T_c; the last row is an instant before t = T (the state at t = T is the final
+    SimState, as a row: ``final_instant``). With ``cfg.continuous`` an instant is one RK4
+    step dt (= T_c) of the continuous-time loop (DESIGN 5).
     """
     _check_dtype(cfg)
     dtype = jnp.dtype(cfg.dtype)

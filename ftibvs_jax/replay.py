@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,20 @@ def _check_record(rec: dict, where: str) -> dict:
                          f"{out['leader'].shape}; index a batched record first")
     if out["t"].shape[0] < 1:
         raise ValueError(f"{where}: empty trajectory")
+    for k in ("t", "leader", "follower", "pixel"):
+        if out[k].dtype.kind not in "fiu" or out[k].shape[:1] != out["t"].shape[:1]:
+            raise ValueError(f"{where}: trajectory key {k!r} must be numeric with one row per record time "
+                             f"({out['t'].shape[0]}), got dtype {out[k].dtype} shape {out[k].shape}")
+    # the rows shown: up to the first event (later rows are frozen copies); beta may be NaN
+    # (controllers without boundaries), poses and pixels may not
+    ev = _event_row(out["status"])
+    shown = out["t"].shape[0] if ev is None else ev
+    for k in ("t", "leader", "follower", "pixel"):
+        bad = ~np.isfinite(np.asarray(out[k][:shown], np.float64))
+        if bad.any():
+            row = int(np.flatnonzero(bad.reshape(shown, -1).any(-1))[0])
+            raise ValueError(f"{where}: trajectory key {k!r} holds NaN or inf (first at row {row}, before any "
+                             f"event): not a trajectory ftibvs simulate writes; re-run the simulation")
     return out
 
 
@@ -114,8 +129,14 @@ def load_run(source, title: str | None = None) -> Run:
     if p.suffix != ".npz" or not p.exists():
         raise ValueError(f"no trajectory or scenario {str(source)!r}: give a trajectory.npz (or its folder), "
                          f"a shipped scenario name ({', '.join(NAMES)}) or a scenario .toml path")
-    with np.load(p, allow_pickle=False) as z:
-        rec = {k: z[k] for k in z.files}
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise ValueError("a single array")
+            rec = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        why = "holds pickled objects" if "pickle" in str(exc) else "not a NumPy .npz archive"
+        raise ValueError(f"{p}: {why}: give the trajectory.npz that ftibvs simulate writes (or its folder)") from None
     toml_path = p.with_name("scenario.toml")
     meta: dict = {}
     if toml_path.exists():

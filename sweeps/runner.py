@@ -11,7 +11,7 @@ core per device, so give JAX one device per core *before jax is imported*::
 (``ftibvs-sweep --devices N`` does the latter.) On a GPU host the mesh holds the GPUs.
 
 Multi-host. Under ``jax.distributed.initialize(...)`` the same code runs in every process:
-every process samples the same sweep (deterministic from the seed), the mesh spans the
+every process samples the same chunk (deterministic from the seed), the mesh spans the
 devices of all processes, each process feeds and reads back only the rows of its own
 devices and writes them as its part of each chunk (``chunks/*.p{I}of{P}.npz``); process 0
 waits for every part, then writes the tables, the summary and the figures.
@@ -19,13 +19,18 @@ waits for every part, then writes the tables, the summary and the figures.
 Chunks. The scenarios of each static group (distinct SimConfig: control period, delay)
 are cut into chunks of ``chunk_size`` (rounded up to a multiple of the device count); the
 last chunk is padded with copies of its last scenario (results dropped), so each group
-compiles once. A finished chunk is written atomically; a rerun skips it, so a killed
-sweep resumed with the same command ends with the same results as an uninterrupted one.
+compiles once. Each chunk is sampled just before it runs (``build.SweepPlan``: memory
+bounded by the chunk size whatever n). A finished chunk is written atomically; a rerun
+skips it, so a killed sweep resumed with the same command ends with the same results as
+an uninterrupted one, and a rerun with a larger n grows the sweep (scenario i does not
+depend on n: the full chunks are kept, the partial last chunk of each group recomputed).
 """
 from __future__ import annotations
 
 import functools
+import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -38,8 +43,9 @@ from ftibvs_jax import metrics
 from ftibvs_jax.study import Progress, atomic_savez, atomic_write
 
 from . import store
-from .build import Sweep
-from .spec import SweepSpec, load_spec
+from .build import SweepPlan, merge_reports
+from .sampling import SAMPLER_VERSION, build_scenario
+from .spec import SweepSpec, check_count, load_spec
 
 # The table's metric columns, named by ftibvs_jax.metrics (units in metrics.UNITS).
 METRIC_NAMES = tuple(f"min_{k}" for k in metrics.MARGIN_NAMES) + (
@@ -96,8 +102,11 @@ def _local_rows(arr) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([rows[i] for i in order]), np.concatenate([vals[i] for i in order])
 
 
-def plan_chunks(sweep: Sweep, chunk_size: int) -> list:
-    """[(group, chunk id, global indices)], chunk_size rounded up to a multiple of devices."""
+def plan_chunks(sweep, chunk_size: int, n: int | None = None) -> list:
+    """[(group, chunk id, global indices)] of a ``Sweep`` (or ``SweepPlan`` with ``n``):
+    chunk c of group g = the scenarios c*chunk_size .. of group g, in index order."""
+    if isinstance(sweep, SweepPlan):
+        return list(sweep.chunks(int(n), chunk_size))
     plan = []
     for g in range(len(sweep.configs)):
         idx = np.flatnonzero(sweep.group == g)
@@ -110,83 +119,101 @@ def effective_chunk_size(chunk_size: int, n_devices: int) -> int:
     return int(math.ceil(chunk_size / n_devices) * n_devices)
 
 
-def _take(sc, idx, dtype):
-    return jax.tree_util.tree_map(lambda x: np.asarray(x[idx], dtype), sc)
-
-
 def _metrics_table(data: dict, cfgs: list, group: np.ndarray) -> dict:
     """The metric columns (``METRIC_COLUMNS``) of the chunk arrays ``data`` (float64)."""
     st = data["status"].astype(np.int64)
-    T_c = np.asarray([cfgs[g].control_period for g in group])
+    T_c = np.asarray([c.control_period for c in cfgs])[group]
     run = fj.Running(**{k: np.asarray(data[k], np.float64 if k != "n_ok" else np.int64)
                         for k in ("mins", "ints", "peaks", "settle", "final_error", "n_ok")})
     named = metrics.named(run, T_c)
-    return {"status": st, "status_name": np.asarray([fj.STATUS_NAMES[s] for s in st], dtype=object),
+    return {"status": st, "status_name": np.asarray(fj.STATUS_NAMES, dtype=object)[st],
             "event_time": np.asarray(data["event_time"], np.float64), **{k: named[k] for k in METRIC_NAMES}}
 
 
 def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = True,
               n: int | None = None, plots: bool = True, devices=None, max_chunks: int | None = None,
               quiet: bool = False) -> dict:
-    """Run (or resume) a sweep and return its table.
+    """Run (or resume, or grow) a sweep and return its table.
 
     Args:
       spec: a SweepSpec, a spec dict or a TOML path (see ``sweeps.spec.load_spec``).
-      out_dir: output folder (created; resumed when it holds the same sweep).
+      out_dir: output folder (created; resumed when it holds the same sweep; grown when it
+        holds the same sweep with a smaller n: its full chunks are kept, the scenarios of
+        the smaller n are the first ones of the larger).
       chunk_size: scenarios per chunk (default spec.chunk_size); fixed for a folder.
       progress: print the progress line to stderr.
       n: override spec.n.  plots: write figures.  devices: mesh devices (default all).
       max_chunks: stop after computing this many new chunks (returns None; for tests).
-      quiet: do not print the summary.
+      quiet: do not print the summary (nor the resume line).
     Returns:
       {column: numpy array [n]}: index, group, control_period, delay, the sampled
       parameters and ``METRIC_COLUMNS`` (on every process under jax.distributed only
       process 0 returns the table; the others return None).
+    Scenarios are sampled chunk by chunk (``SweepPlan``): memory is bounded by the chunk
+    size, not n (the final table holds one row of numbers per scenario).
     A float64 sweep needs ``jax_enable_x64`` on (the CLI and the tests switch it; a library
-    call does not): a ValueError says so otherwise.
+    call does not): a ValueError says so otherwise. A damaged (e.g. truncated) chunk file
+    is moved aside to ``*.damaged`` and its chunk recomputed.
     """
+    from types import SimpleNamespace
+
     from . import summary as summ
 
     spec = load_spec(spec)
     out = Path(out_dir)
-    chunk_size = int(chunk_size or spec.chunk_size)
-    sweep = spec.build(n)
-    if any(c.dtype == "float64" for c in sweep.configs) and not jax.config.jax_enable_x64:
+    n = check_count("n", spec.n if n is None else n)
+    chunk_size = check_count("chunk_size", spec.chunk_size if chunk_size is None else chunk_size)
+    plan = SweepPlan(spec)
+    if any(c.dtype == "float64" for c in plan.configs) and not jax.config.jax_enable_x64:
         raise ValueError('this sweep runs in float64 (sim.dtype): call jax.config.update("jax_enable_x64", True) '
                          'first (ftibvs-sweep does), or set [sim] dtype = "float32"')
     mesh = make_mesh(devices)
     n_dev = mesh.devices.size
     csize = effective_chunk_size(chunk_size, n_dev)
     h = spec.hash()
-    manifest = {"name": spec.name, "hash": h, "n": sweep.n, "chunk_size": chunk_size,
-                "configs": [vars(c) for c in sweep.configs], "spec": spec.to_dict(),
-                "sampling": sweep.report, "jax": jax.__version__}
+    manifest = {"name": spec.name, "hash": h, "n": n, "chunk_size": chunk_size,
+                "configs": [vars(c) for c in plan.configs], "spec": spec.to_dict(), "sampler": SAMPLER_VERSION,
+                "jax": jax.__version__}
     pid, nproc = jax.process_index(), jax.process_count()
+    say = (lambda msg: print(f"ftibvs-sweep: {msg}", file=sys.stderr)) if (pid == 0 and not quiet) else (lambda m: None)
     if pid == 0:
-        store.open_folder(out, manifest)
-        atomic_write(out / "sampling.json", summ.json_dumps(sweep.report))
+        old = store.open_folder(out, manifest)
+        if old is not None and old.get("n") != n:           # grow: the old partial chunks are recomputed
+            for g, c, idx in plan.chunks(int(old["n"]), csize):
+                if idx.size < csize:
+                    store.remove_chunk(out, g, c)
+            store.write_manifest(out, manifest)
+            say(f"growing {out} from n = {old['n']} to n = {n} (its full chunks are kept)")
     else:
         _wait_for(out / store.MANIFEST)
-        store.open_folder(out, manifest)
-    plan = plan_chunks(sweep, csize)
-    done = sum(idx.size for g, c, idx in plan if store.chunk_done(out, g, c))
+        store.open_folder(out, manifest, check_n=False)
+    done = store.done_chunks(out)
+    if pid == 0:
+        for p in store.damaged_parts(out, done):
+            say(f"{p} is damaged (not a readable chunk file: truncated?): moved to {p.name}.damaged, "
+                "recomputing its chunk")
+        done = store.done_chunks(out)
+    n_done = sum(idx.size for g, c, idx in plan.chunks(n, csize) if (g, c) in done) if done else 0
+    if n_done:
+        say(f"resuming {out}: {n_done} of {n} scenarios already done ({len(done)} chunk(s)), computing the other "
+            f"{n - n_done}")
     # the first chunk includes the compile: the rate counts from the next ones
-    prog = Progress(sweep.n, "ftibvs-sweep", "scenarios", done=done, enabled=progress and pid == 0, skip_first=True)
+    prog = Progress(n, "ftibvs-sweep", "scenarios", done=n_done, enabled=progress and pid == 0, skip_first=True)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     computed = 0
-    for g, c, idx in plan:
-        if store.chunk_done(out, g, c):
+    for g, c, idx in plan.chunks(n, csize):
+        if (g, c) in done:
             continue
         if max_chunks is not None and computed >= max_chunks:
             prog.close()
             return None
-        cfg = sweep.configs[g]
-        pad = np.concatenate([idx, np.full(csize - idx.size, idx[-1], idx.dtype)])
-        sc = _take(sweep.scenarios, pad, np.dtype(cfg.dtype))
-        keys = sweep.keys[pad]
+        cfg = plan.configs[g]
+        leaves, params, keys, report = plan.sample(idx)
+        pos = np.concatenate([np.arange(idx.size), np.full(csize - idx.size, idx.size - 1)])
+        sc = build_scenario({k: np.asarray(v[pos], np.dtype(cfg.dtype)) for k, v in leaves.items()})
         fn = chunk_function(cfg, mesh)
-        res = fn(jax.tree_util.tree_map(lambda x: global_array(x, shard), sc), global_array(keys, shard),
-                 sweep.controller)
+        res = fn(jax.tree_util.tree_map(lambda x: global_array(x, shard), sc), global_array(keys[pos], shard),
+                 plan.controller)
         part = {}
         rows = None
         for k in _CHUNK_KEYS:
@@ -195,8 +222,11 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
             part[k] = v
         keep = rows < idx.size
         part = {k: v[keep] for k, v in part.items()}
-        part["index"] = pad[rows[keep]]
+        local = pos[rows[keep]]
+        part["index"] = idx[local]
+        part.update({f"p:{k}": v[local] for k, v in params.items()})
         part["hash"] = np.asarray(h)
+        part["report"] = np.asarray(json.dumps(report))
         path = store.part_path(out, g, c, pid, nproc)
         if not path.exists():  # never overwrite a finished part
             atomic_savez(path, **part)
@@ -205,11 +235,12 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     prog.close()
     if pid != 0:
         return None
-    for g, c, _ in plan:
+    for g, c, _ in plan.chunks(n, csize):
         _wait_for_chunk(out, g, c)
-    table = assemble(sweep, out, plan, h)
+    table, report = assemble(plan, n, out, csize, h)
     store.write_table(out, table)
-    s = summ.summarize(table, sweep)
+    atomic_write(out / "sampling.json", summ.json_dumps(report))
+    s = summ.summarize(table, SimpleNamespace(spec=spec, configs=plan.configs, report=report))
     atomic_write(out / "summary.json", summ.json_dumps(s))
     text = summ.format_summary(s)
     atomic_write(out / "summary.txt", text)
@@ -217,7 +248,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         print(text)
     if plots:
         from . import plots as pl
-        pl.write_figures(table, sweep, out / "figures")
+        pl.write_figures(table, None, out / "figures")
     return table
 
 
@@ -237,30 +268,38 @@ def _wait_for_chunk(out, g, c, timeout: float = 600.0):
         time.sleep(0.05)
 
 
-def assemble(sweep: Sweep, out: Path, plan: list, h: str) -> dict:
-    """Read every finished chunk back into one table in scenario-index order."""
-    n = sweep.n
-    data = {}
-    for g, c, idx in plan:
+def assemble(plan: SweepPlan, n: int, out: Path, csize: int, h: str) -> tuple[dict, dict]:
+    """Read every finished chunk back into one table in scenario-index order; returns
+    (table, merged sampling report)."""
+    data, params, reports = {}, {}, []
+    group = np.zeros(n, np.int64)
+    for g, c, idx in plan.chunks(n, csize):
         ch = store.read_chunk(out, g, c)
         if str(ch["hash"]) != h:
             raise ValueError(f"chunk g{g} c{c} in {out} belongs to another sweep (hash {ch['hash']})")
         if not np.array_equal(ch["index"], idx):
             raise ValueError(f"chunk g{g} c{c} in {out} holds scenarios {ch['index'][:4]}..., expected "
                              f"{idx[:4]}...: the folder was written with another chunking")
-        for k in _CHUNK_KEYS:
-            v = ch[k]
-            buf = data.setdefault(k, np.zeros((n,) + v.shape[1:], np.float64 if v.dtype.kind == "f" else v.dtype))
+        group[idx] = g
+        reports.append(json.loads(str(ch["report"])))
+        for k, v in ch.items():
+            if k in ("hash", "report", "index"):
+                continue
+            dst = params if k.startswith("p:") else data
+            name = k[2:] if k.startswith("p:") else k
+            buf = dst.get(name)
+            if buf is None:
+                buf = dst[name] = np.zeros((n,) + v.shape[1:], np.float64 if v.dtype.kind == "f" else v.dtype)
             buf[idx] = v
-    cfgs = sweep.configs
-    table = {"index": np.arange(n), "group": sweep.group.copy(),
-             "control_period": np.asarray([cfgs[g].control_period for g in sweep.group]),
-             "delay": np.asarray([cfgs[g].delay for g in sweep.group], np.int64)}
-    table.update(_metrics_table(data, cfgs, sweep.group))
-    for k, v in sweep.params.items():
+    cfgs = plan.configs
+    table = {"index": np.arange(n), "group": group,
+             "control_period": np.asarray([c.control_period for c in cfgs])[group],
+             "delay": np.asarray([c.delay for c in cfgs], np.int64)[group]}
+    table.update(_metrics_table(data, cfgs, group))
+    for k, v in params.items():
         if k not in ("control.period", "control.delay"):
             table[k] = v
-    return table
+    return table, merge_reports(reports, n)
 
 
 def compare_controllers(spec, out_dir, names=None, **kw) -> dict:

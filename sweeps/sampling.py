@@ -24,20 +24,36 @@ low/high/mean/std broadcast with NumPy rules against the leaf's shape: a scalar 
 every element, a list gives one value per element (for ``obstacles.centers`` [N, 2] a [2]
 list applies per coordinate, an [N, 2] list per element).
 
+Modes (optional key ``mode`` of a path's table)
+-----------------------------------------------
+- ``mode = "per_element"`` (default): the distribution gives the value of every element
+  (independently for uniform / normal), as above.
+- ``mode = "scale"``: ONE number x per scenario from the distribution (its parameters are
+  scalars); the whole leaf (or element) becomes base * x, e.g. a leader speed schedule
+  ``leader.v`` scaled as a whole keeps its shape.
+- ``mode = "offset"``: ONE number x per scenario; the leaf becomes base + x.
+The table's column is then the drawn x (named by the path).
+
 Randomness (STYLE 6): ``key`` is an int seed, a new-style ``jax.random.key`` or raw key
 data (uint32[2]). Each path gets its own key ``fold_in(key, crc32(path))``, so adding or
-removing one path leaves the draws of the others unchanged. Uniform bits come from
-``jax.random.bits`` and are turned into float64 in NumPy, so the sampled values are the
-same with and without ``jax_enable_x64``.
+removing one path leaves the draws of the others unchanged, and each scenario i its own
+key ``fold_in(path key, i)`` (sampler version 2, ``SAMPLER_VERSION``): the values of
+scenario i depend on the seed and i only, never on n or on which other scenarios are
+drawn with it, so a sweep is sampled chunk by chunk in bounded memory, a larger n keeps
+the first n scenarios, and drawing scenarios [a, b) alone equals drawing [0, n) and
+slicing. Uniform bits come from ``jax.random.bits`` and are turned into float64 in NumPy,
+so the sampled values are the same with and without ``jax_enable_x64``.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import zlib
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
@@ -46,6 +62,7 @@ SHAPES = fj.SCENARIO_SHAPES
 DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
          "choice": ("values",), "grid": ("values",)}
 _OPTIONAL = {"choice": ("weights",)}
+MODES = ("per_element", "scale", "offset")
 _PATH_RE = re.compile(r"^([a-z_]+)\.([A-Za-z0-9_]+)(?:\[([0-9, ]+)\])?$")
 
 
@@ -67,19 +84,54 @@ def path_key(key, name: str) -> jax.Array:
     return jax.random.fold_in(as_key(key), zlib.crc32(name.encode()) & 0x7FFFFFFF)
 
 
-def uniform01(key, shape) -> np.ndarray:
-    """float64 U[0, 1) with 53 random bits, independent of jax_enable_x64."""
-    bits = np.asarray(jax.random.bits(key, (2,) + tuple(shape), np.uint32)).astype(np.uint64)
-    hi, lo = bits[0] >> np.uint64(5), bits[1] >> np.uint64(6)  # 27 + 26 bits
+SAMPLER_VERSION = 2      # 2: one key per scenario (fold_in(path key, i)); part of the sweep hash
+MAX_ROWS = 2 ** 32       # scenario indices are folded in as uint32
+
+
+@functools.lru_cache(maxsize=None)
+def _row_bits_fn(k: int):
+    def one(kd, i):
+        return jax.random.bits(jax.random.fold_in(jax.random.wrap_key_data(kd), i), (k,), jnp.uint32)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+def row_bits(key, rows, k: int) -> np.ndarray:
+    """uint32 [R, k]: k random words of each scenario index in ``rows`` [R], from the
+    scenario's own key fold_in(key, i)."""
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    if rows.size == 0:
+        return np.zeros((0, k), np.uint32)
+    kd = jax.random.key_data(as_key(key))
+    # pad to a power of two (>= 64): one compile per bucket, not per batch size
+    R = rows.size
+    P = max(64, 1 << (R - 1).bit_length())
+    padded = np.zeros(P, np.uint32)
+    padded[:R] = rows
+    return np.asarray(_row_bits_fn(int(k))(kd, jnp.asarray(padded)))[:R]
+
+
+def _bits_to_unit(bits: np.ndarray, S: int) -> np.ndarray:
+    b = bits.astype(np.uint64)
+    hi, lo = b[:, :S] >> np.uint64(5), b[:, S:2 * S] >> np.uint64(6)  # 27 + 26 bits
     return (hi.astype(np.float64) * 67108864.0 + lo.astype(np.float64)) / 9007199254740992.0
 
 
-def normal01(key, shape) -> np.ndarray:
-    """float64 standard normals (Box-Muller on ``uniform01``)."""
-    k1, k2 = jax.random.split(key)
-    u1 = 1.0 - uniform01(k1, shape)  # (0, 1]
-    u2 = uniform01(k2, shape)
-    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+def uniform01(key, rows, shape=()) -> np.ndarray:
+    """float64 U[0, 1) [R, *shape] with 53 random bits per value (independent of
+    jax_enable_x64) for the scenario indices ``rows`` [R] (or range(rows) for an int)."""
+    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
+    S = int(np.prod(shape, dtype=np.int64))
+    return _bits_to_unit(row_bits(key, rows, 2 * S), S).reshape((rows.size,) + tuple(shape))
+
+
+def normal01(key, rows, shape=()) -> np.ndarray:
+    """float64 standard normals [R, *shape] (Box-Muller on two ``uniform01`` streams)."""
+    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
+    S = int(np.prod(shape, dtype=np.int64))
+    bits = row_bits(key, rows, 4 * S)
+    u1 = 1.0 - _bits_to_unit(bits[:, :2 * S], S)  # (0, 1]
+    u2 = _bits_to_unit(bits[:, 2 * S:], S)
+    return (np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)).reshape((rows.size,) + tuple(shape))
 
 
 # --------------------------------------------------------------------------------------
@@ -127,6 +179,11 @@ def parse_path(path: str, base: fj.Scenario) -> LeafPath:
         raise ValueError(f"vary key {path!r}: unknown leaf {leaf!r} of [{table}]; "
                          f"allowed: {sorted(SHAPES[table])}")
     shape = tuple(np.shape(getattr(getattr(base, table), leaf)))
+    if 0 in shape:
+        what = "obstacles" if table == "obstacles" else f"elements in {table}.{leaf}"
+        raise ValueError(f"vary key {path!r}: the base scenario has no {what} ({table}.{leaf} has shape "
+                         f"{shape}), so the path names nothing; give the base scenario "
+                         + ("obstacles or use an [obstacle_field]" if table == "obstacles" else "such elements"))
     index = None
     if idx is not None:
         index = tuple(int(s) for s in idx.split(",") if s.strip())
@@ -194,20 +251,55 @@ def check_dist(path: str, table: Any, shape: tuple = ()) -> dict:
     return out
 
 
-def draw(key, d: dict, n: int, shape: tuple) -> np.ndarray:
+def draw(key, d: dict, rows, shape: tuple) -> np.ndarray:
+    """Values [R, *shape] of the checked distribution ``d`` for the scenario indices
+    ``rows`` [R] (an int n: range(n)); a choice picks one whole value per scenario."""
+    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
     dist = d["dist"]
     if dist == "uniform":
-        return d["low"] + (d["high"] - d["low"]) * uniform01(key, (n,) + shape)
+        return d["low"] + (d["high"] - d["low"]) * uniform01(key, rows, shape)
     if dist == "normal":
-        return d["mean"] + d["std"] * normal01(key, (n,) + shape)
+        return d["mean"] + d["std"] * normal01(key, rows, shape)
     # choice
-    u = uniform01(key, (n,))
+    u = uniform01(key, rows)
     w = d.get("weights")
     if w is None:
         idx = np.minimum((u * len(d["values"])).astype(np.int64), len(d["values"]) - 1)
     else:
         idx = np.minimum(np.searchsorted(np.cumsum(w), u, side="right"), len(w) - 1)
     return d["values"][idx]
+
+
+def split_mode(path: str, table: Any) -> tuple[str, Any]:
+    """(mode, the distribution table without ``mode``) of one ``[vary]`` entry."""
+    if not isinstance(table, dict) or "mode" not in table:
+        return "per_element", table
+    mode = table["mode"]
+    if mode not in MODES:
+        raise ValueError(f"vary.{path}.mode must be one of {list(MODES)}, got {mode!r}")
+    return mode, {k: v for k, v in table.items() if k != "mode"}
+
+
+def check_vary(lp: "LeafPath", table: Any) -> tuple[str, dict, tuple]:
+    """(mode, checked distribution, shape of one draw) of the ``[vary]`` entry of ``lp``:
+    per_element draws the shape of what the path names, scale / offset one number."""
+    mode, t = split_mode(lp.text, table)
+    shape = lp.shape if mode == "per_element" else ()
+    return mode, check_dist(lp.text, t, shape), shape
+
+
+def apply_vary(arr: np.ndarray, lp: "LeafPath", mode: str, v: np.ndarray) -> None:
+    """Write the draws ``v`` [R, *shape] of ``lp`` into the leaf ``arr`` [R, *leaf_shape]
+    in place (set, scale or offset the base values)."""
+    sel = (slice(None),) + (lp.index if lp.index is not None else ())
+    if mode != "per_element":
+        v = v.reshape(v.shape[:1] + (1,) * (arr[sel].ndim - 1))
+    if mode == "scale":
+        arr[sel] = arr[sel] * v
+    elif mode == "offset":
+        arr[sel] = arr[sel] + v
+    else:
+        arr[sel] = v
 
 
 def _leaf_get(sc, table, leaf):
@@ -226,22 +318,26 @@ def build_scenario(leaves: dict) -> fj.Scenario:
     return fj.Scenario(**parts)
 
 
-def sample_columns(entries: list, n: int, key) -> dict:
-    """Draw named columns: entries = [(name, shape, checked dist)] -> {name: [n, *shape]}.
+def sample_columns(entries: list, rows, key, only=None) -> dict:
+    """Draw named columns for the scenario indices ``rows`` [R] (an int n: range(n)):
+    entries = [(name, shape, checked dist)] -> {name: [R, *shape]}.
 
-    All "grid" entries form one full factorial (first varies slowest) tiled over the n
-    scenarios; every random entry uses its own key ``path_key(key, name)``.
+    All "grid" entries form one full factorial (first varies slowest) tiled over the
+    scenario indices: scenario i gets cell i mod P. Every random entry uses its own key
+    ``path_key(key, name)`` and, per scenario, ``fold_in(that, i)``. ``only``: the names
+    of the random entries to draw (default all; the grids are always computed).
     """
+    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows, np.int64)
     values = {}
     grids = [(name, d) for name, _, d in entries if d["dist"] == "grid"]
     if grids:
         sizes = [len(d["values"]) for _, d in grids]
-        cell = np.arange(n) % int(np.prod(sizes))
+        cell = rows % int(np.prod(sizes))
         for (name, d), idx in zip(grids, np.unravel_index(cell, sizes)):
             values[name] = d["values"][idx]
     for name, shape, d in entries:
-        if d["dist"] != "grid":
-            values[name] = draw(path_key(key, name), d, n, shape)
+        if d["dist"] != "grid" and (only is None or name in only):
+            values[name] = draw(path_key(key, name), d, rows, shape)
     return values
 
 
@@ -252,28 +348,38 @@ def columns_of(name: str, shape: tuple) -> list[str]:
     return [f"{name}[{','.join(map(str, ix))}]" for ix in np.ndindex(*shape)]
 
 
-def sample_vary(base: fj.Scenario, vary: dict, n: int, key) -> tuple[fj.Scenario, dict[str, np.ndarray]]:
-    """Draw ``n`` scenarios from distributions over leaves of ``base``.
+def sample_vary(base: fj.Scenario, vary: dict, n, key) -> tuple[fj.Scenario, dict[str, np.ndarray]]:
+    """Draw scenarios from distributions over leaves of ``base``.
 
     Args:
       base: one unbatched Scenario (leaves without a batch axis).
-      vary: {path: distribution table} (see the module docstring); may be empty.
-      n: number of scenarios, >= 1.
+      vary: {path: distribution table (optional ``mode``)} (see the module docstring); may be empty.
+      n: number of scenarios (>= 1), or an array of scenario indices [R] (the scenarios
+        with those indices of the same draw: sample_vary(.., n, k) sliced at rows equals
+        sample_vary(.., rows, k)).
       key: int seed, typed jax.random key or raw key data; per-path keys are folded in.
 
     Returns:
-      (batched Scenario with float64 NumPy leaves of leading axis n,
+      (batched Scenario with float64 NumPy leaves of leading axis n (or R),
        {column: float64 [n]} of the sampled values, one column per path or, for a
-       vector leaf, per element "path[i]" / "path[i,j]").
-    Raises ValueError naming the key for unknown paths, dists, keys, bad shapes,
+       vector leaf drawn per element, per element "path[i]" / "path[i,j]").
+    Raises ValueError naming the key for unknown paths, dists, keys, modes, bad shapes,
     empty ranges, or two paths covering the same element.
     """
-    if not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be an integer >= 1, got {n!r}")
-    n = int(n)
+    if np.ndim(n) == 0:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_ROWS:
+            raise ValueError(f"n must be an integer in [1, 2^32], got {n!r}")
+        rows = np.arange(int(n))
+    else:
+        rows = np.asarray(n)
+        if rows.dtype.kind not in "iu" or rows.ndim != 1 or rows.size == 0 or rows.min() < 0 \
+                or rows.max() >= MAX_ROWS:
+            raise ValueError(f"scenario indices must be a non-empty 1-D integer array in [0, 2^32), got "
+                             f"dtype {rows.dtype}, shape {rows.shape}")
+    R = rows.size
     if not isinstance(vary, dict):
         raise ValueError(f"vary must be a table {{path: distribution}}, got {type(vary).__name__}")
-    leaves = broadcast_scenario(base, n)
+    leaves = broadcast_scenario(base, R)
     parsed = [(parse_path(p, base), t) for p, t in vary.items()]
     covered: dict = {}
     for lp, _ in parsed:
@@ -282,17 +388,13 @@ def sample_vary(base: fj.Scenario, vary: dict, n: int, key) -> tuple[fj.Scenario
             if other != lp.text:
                 raise ValueError(f"vary keys {other!r} and {lp.text!r} both set element {list(e)} "
                                  f"of {lp.table}.{lp.leaf}")
-    dists = [(lp, check_dist(lp.text, t, lp.shape)) for lp, t in parsed]
-    values = sample_columns([(lp.text, lp.shape, d) for lp, d in dists], n, key)
+    dists = [(lp,) + check_vary(lp, t) for lp, t in parsed]
+    values = sample_columns([(lp.text, shape, d) for lp, _, d, shape in dists], rows, key)
     table = {}
-    for lp, _ in dists:
+    for lp, mode, _, shape in dists:
         v = values[lp.text]
-        arr = leaves[(lp.table, lp.leaf)]
-        if lp.index is None:
-            arr[...] = v
-        else:
-            arr[(slice(None),) + lp.index] = v
-        flat = v.reshape(n, -1)
-        for j, col in enumerate(lp.columns()):
+        apply_vary(leaves[(lp.table, lp.leaf)], lp, mode, v)
+        flat = v.reshape(R, -1)
+        for j, col in enumerate(columns_of(lp.text, shape)):
             table[col] = np.ascontiguousarray(flat[:, j])
     return build_scenario(leaves), table

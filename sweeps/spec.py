@@ -21,7 +21,7 @@ import ftibvs_jax as fj
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
-from .sampling import check_dist, parse_path
+from .sampling import SAMPLER_VERSION, check_dist, check_vary, parse_path
 
 if TYPE_CHECKING:
     from .build import Sweep
@@ -65,6 +65,14 @@ FIELD_KEYS = {
     "mode": '"replace" (default) the base obstacles, or "add" to them',
     "path_step": "sampling step of the leader's path (s, default 0.05)",
 }
+def check_count(where: str, v, lo: int = 1) -> int:
+    """``v`` if it is an integer in [lo, 2^32] (``n``, ``chunk_size``, ``seed``, ...; booleans
+    are not integers); else ValueError naming ``where`` and the range."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 2 ** 32:
+        raise ValueError(f"{where} must be an integer in [{lo}, 2^32], got {v!r}")
+    return int(v)
+
+
 def as_dist(where: str, v, shape=(), list_is="grid") -> dict:
     """A checked distribution from a number (fixed), a list (grid/choice of values) or a table."""
     if isinstance(v, dict):
@@ -128,13 +136,15 @@ class SweepSpec:
             raise ValueError(f"[controller]: {exc}; allowed: name, freeze_h, no_observer, no_obstacles, linear") from None
 
     def canonical(self) -> dict:
-        """Everything that determines the results (not chunk_size, not the file name)."""
+        """Everything that determines the results of scenario i (not n: a larger n keeps the
+        first n scenarios; not chunk_size, not the file name)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for k in ("chunk_size", "source", "description"):
+        for k in ("chunk_size", "source", "description", "n"):   # n may grow (prefix-stable sampling)
             d.pop(k)
         sc, cfg, _ = self.load_base()
         d["base"] = fj.dumps(sc, cfg)
         d["jax"] = jax.__version__
+        d["sampler"] = SAMPLER_VERSION
         return d
 
     def hash(self) -> str:
@@ -177,8 +187,8 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     kw = {k: d[k] for k in d}
     kw.setdefault("name", Path(source).stem if source else "sweep")
     for k in ("n", "seed", "chunk_size", "max_attempts"):
-        if k in kw and (not isinstance(kw[k], int) or isinstance(kw[k], bool) or kw[k] < (0 if k == "seed" else 1)):
-            raise ValueError(f"{k} must be an integer >= {0 if k == 'seed' else 1}, got {kw[k]!r}")
+        if k in kw:
+            check_count(k, kw[k], 0 if k == "seed" else 1)
     if kw.get("on_invalid", "resample") not in ON_INVALID:
         raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {kw['on_invalid']!r}")
     for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field"):
@@ -196,8 +206,7 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     if "record_every" in spec.sim and spec.sim["record_every"] != 0:
         raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
     for p, t in spec.vary.items():
-        lp = parse_path(p, sc)
-        check_dist(lp.text, t, lp.shape)
+        check_vary(parse_path(p, sc), t)
     seen = {}
     for p in spec.vary:
         for e in parse_path(p, sc).elements():

@@ -6,10 +6,12 @@ Layout of ``OUT``::
                                   groups, the spec (``ftibvs_jax.study.claim_folder``)
     chunks/g{G:03d}_c{C:06d}.p{I}of{P}.npz
                                   one finished chunk (part I of P processes): global
-                                  scenario indices and the metrics of those scenarios
+                                  scenario indices, the metrics and the sampled
+                                  parameters (``p:<column>``) of those scenarios, and
+                                  the chunk's sampling report
     results.csv, results.npz      one row per scenario (written at the end)
     summary.json, summary.txt     success rate, failure causes, quantiles
-    sampling.json                 what the sampler rejected and why
+    sampling.json                 what the sampler rejected and why (written at the end)
     figures/*.png                 histograms, failure rate per parameter, 2-D map
 
 Every file is written to a temporary name and moved into place with ``os.replace``, so
@@ -20,35 +22,69 @@ from __future__ import annotations
 import glob
 import os
 import re
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from ftibvs_jax.study import RUN_FILE, atomic_savez, atomic_write, claim_folder
+from ftibvs_jax.study import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
 
 MANIFEST = RUN_FILE
 _PART = re.compile(r"^g(\d+)_c(\d+)\.p(\d+)of(\d+)\.npz$")
 
 
-def open_folder(out: Path, manifest: dict) -> None:
+def open_folder(out: Path, manifest: dict, check_n: bool = True) -> dict | None:
     """Create ``out`` for this sweep, or check that it holds the same sweep
     (``ftibvs_jax.study.claim_folder``, kind "sweep", the spec hash as fingerprint).
 
-    Raises ValueError when the folder holds another command's run, a different sweep
-    (another spec hash) or the same sweep chunked differently; nothing in it is touched then.
+    Returns the folder's previous manifest (None for a new folder). Raises ValueError when
+    the folder holds another command's run, a different sweep (another spec hash), the
+    same sweep chunked differently, or with a larger n (a sweep grows, never shrinks);
+    nothing in it is touched then. A smaller n in the folder is a sweep to grow (the
+    caller updates the manifest with ``write_manifest``).
     """
     out = Path(out)
     old = claim_folder(out, "sweep", manifest["hash"], {k: v for k, v in manifest.items() if k != "hash"})
     if old is not None:
-        for k in ("n", "chunk_size"):
-            if old.get(k) != manifest[k]:
-                raise ValueError(f"output folder {out} holds this sweep with {k} = {old.get(k)}, "
-                                 f"not {manifest[k]}: rerun with the same {k} (its chunks are kept)")
+        if old.get("chunk_size") != manifest["chunk_size"]:
+            raise ValueError(f"output folder {out} holds this sweep with chunk_size = {old.get('chunk_size')}, "
+                             f"not {manifest['chunk_size']}: rerun with the same chunk_size (its chunks are kept)")
+        if check_n and int(old.get("n", 0)) > manifest["n"]:
+            raise ValueError(f"output folder {out} holds this sweep with n = {old.get('n')}, more than "
+                             f"n = {manifest['n']}: a sweep can grow (a larger --n keeps its chunks) but not "
+                             f"shrink; rerun with --n {old.get('n')} or choose another --out")
     (out / "chunks").mkdir(parents=True, exist_ok=True)
+    return old
+
+
+def write_manifest(out: Path, manifest: dict) -> None:
+    """Rewrite run.json with ``manifest`` (the sweep grew)."""
+    atomic_json(Path(out) / MANIFEST, {"kind": "sweep", "fingerprint": manifest["hash"],
+                                       **{k: v for k, v in manifest.items() if k != "hash"}},
+                indent=1, sort_keys=True)
 
 
 def part_path(out: Path, g: int, c: int, pid: int, nproc: int) -> Path:
     return Path(out) / "chunks" / f"g{g:03d}_c{c:06d}.p{pid}of{nproc}.npz"
+
+
+def _parts(out: Path) -> dict:
+    """{(g, c): {P: {pid: path}}} of every chunk part file in ``out/chunks`` (one listing)."""
+    parts: dict = {}
+    d = Path(out) / "chunks"
+    if not d.is_dir():
+        return parts
+    for name in os.listdir(d):
+        m = _PART.match(name)
+        if m:
+            g, c, i, P = (int(x) for x in m.groups())
+            parts.setdefault((g, c), {}).setdefault(P, {})[i] = d / name
+    return parts
+
+
+def done_chunks(out: Path) -> set:
+    """{(g, c)} of the chunks whose parts of some process count are all on disk."""
+    return {gc for gc, byP in _parts(out).items() if any(set(f) == set(range(P)) for P, f in byP.items())}
 
 
 def chunk_done(out: Path, g: int, c: int) -> bool:
@@ -61,20 +97,54 @@ def chunk_done(out: Path, g: int, c: int) -> bool:
     return any(ids == set(range(P)) for P, ids in parts.items())
 
 
+def remove_chunk(out: Path, g: int, c: int) -> None:
+    """Delete every part of chunk (g, c) (a partial last chunk of a sweep that grows)."""
+    for byP in _parts(out).get((g, c), {}).values():
+        for p in byP.values():
+            p.unlink(missing_ok=True)
+
+
+def _readable(p: Path) -> bool:
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {"index", "hash", "status"} <= set(z.files) and z["index"].shape == z["status"].shape
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
+        return False
+
+
+def damaged_parts(out: Path, chunks=None) -> list[Path]:
+    """Move every unreadable part file (of ``chunks``, default all) aside to
+    ``NAME.damaged`` (then its chunk is no longer done and is recomputed); returns them."""
+    bad = []
+    for gc, byP in _parts(out).items():
+        if chunks is not None and gc not in chunks:
+            continue
+        for files in byP.values():
+            for p in files.values():
+                if not _readable(p):
+                    os.replace(p, p.with_name(p.name + ".damaged"))
+                    bad.append(p)
+    return bad
+
+
 def read_chunk(out: Path, g: int, c: int) -> dict:
-    """The concatenated parts of one finished chunk (rows in global-index order)."""
-    parts = {}
-    for p in glob.glob(str(Path(out) / "chunks" / f"g{g:03d}_c{c:06d}.p*of*.npz")):
-        m = _PART.match(os.path.basename(p))
-        if m:
-            parts.setdefault(int(m.group(4)), {})[int(m.group(3))] = p
-    for P, files in sorted(parts.items()):
+    """The concatenated parts of one finished chunk (rows in global-index order); the
+    0-d entries (hash, report) are taken from part 0. A file that cannot be read is a
+    ValueError naming it (delete it and rerun the same command: its chunk is recomputed)."""
+    for P, files in sorted(_parts(out).get((g, c), {}).items()):
         if set(files) == set(range(P)):
-            data = [dict(np.load(files[i])) for i in range(P)]
-            cat = {k: np.concatenate([d[k] for d in data]) for k in data[0] if k != "hash"}
+            data = []
+            for i in range(P):
+                try:
+                    with np.load(files[i], allow_pickle=False) as z:
+                        data.append({k: z[k] for k in z.files})
+                except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                    raise ValueError(f"chunk file {files[i]} is damaged ({type(exc).__name__}): delete it and "
+                                     f"rerun the same command (its chunk is recomputed)") from None
+            cat = {k: np.concatenate([d[k] for d in data]) for k in data[0] if data[0][k].ndim}
             order = np.argsort(cat["index"], kind="stable")
             cat = {k: v[order] for k, v in cat.items()}
-            cat["hash"] = data[0]["hash"]
+            cat.update({k: v for k, v in data[0].items() if not v.ndim})
             return cat
     raise FileNotFoundError(f"chunk g{g} c{c} is not finished in {out}")
 

@@ -58,6 +58,8 @@ def summarize(table: dict, sweep=None) -> dict:
         for g, cfg in enumerate(sweep.configs):
             sel = np.asarray(table["group"]) == g
             kk, nn = int(np.sum(st[sel] == 0)), int(sel.sum())
+            if not nn:
+                continue
             groups[f"T_c={cfg.control_period:g}s delay={cfg.delay}"] = {
                 "n": nn, "success_rate": kk / nn if nn else float("nan"), "wilson95": list(wilson(kk, nn)),
                 "failures": {fj.STATUS_NAMES[c]: int(np.sum(st[sel] == c)) for c in sorted(set(st[sel].tolist()) - {0})}}

@@ -72,11 +72,12 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True) -> dic
     from .evaluate import evaluate, format_tables, write_figures
     from ftibvs_jax.study import atomic_write
 
-    from .config import load_config
+    from .config import check_iters, load_config
     from .problem import build_problem
     from .train import prepare_out, train
 
     config = load_config(config)
+    check_iters(iters)
     out = Path(out)
     prepare_out(out, config)  # fails early for a folder of another run
     prob = build_problem(config)

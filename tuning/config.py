@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import ftibvs_jax as fj
@@ -69,6 +70,36 @@ def load_config(path_or_dict) -> TuneConfig:
         raise ValueError(f"{source}: {exc}" if source else str(exc)) from None
 
 
+def check_number(where: str, v, lo=None, hi=None, integer: bool = False, strict: bool = False,
+                 strict_hi: bool = False, note: str = ""):
+    """``v`` if it is a finite number (an integer if ``integer``; booleans and strings are
+    not numbers) within [lo, hi] (open where ``strict``/``strict_hi``); else ValueError
+    naming ``where`` and the allowed range."""
+    kind = "an integer" if integer else "a finite number"
+    rng = []
+    if lo is not None:
+        rng.append(f"{'>' if strict else '>='} {lo}")
+    if hi is not None:
+        rng.append(f"{'<' if strict_hi else '<='} {hi}")
+    want = f"{kind}{' ' + ' and '.join(rng) if rng else ''}{note}"
+    ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+          and (not integer or isinstance(v, int)))
+    if ok and lo is not None:
+        ok = v > lo if strict else v >= lo
+    if ok and hi is not None:
+        ok = v < hi if strict_hi else v <= hi
+    if not ok:
+        raise ValueError(f"{where} must be {want}, got {v!r}")
+    return v
+
+
+def check_iters(iters):
+    """The ``--iters`` override (None = the config's optimizer.iters): an integer >= 1."""
+    if iters is not None:
+        check_number("--iters", iters, lo=1, integer=True)
+    return iters
+
+
 def _check(raw: dict, source) -> TuneConfig:
     check_keys("the tuning config", raw, TOP_KEYS)
     for k in ("params", "objective", "train", "optimizer"):
@@ -97,15 +128,25 @@ def _check(raw: dict, source) -> TuneConfig:
     if o["grad_mode"] not in GRAD_MODES:
         raise ValueError(f"optimizer.grad_mode must be one of {GRAD_MODES}, got {o['grad_mode']!r}")
     for k in ("lr", "clip", "decay"):
-        if not (isinstance(o[k], (int, float)) and not isinstance(o[k], bool) and o[k] > 0):
-            raise ValueError(f"optimizer.{k} must be a number > 0, got {o[k]!r}")
+        check_number(f"optimizer.{k}", o[k], lo=0.0, strict=True)
+    check_number("optimizer.weight_decay", o["weight_decay"], lo=0.0)
+    check_number("optimizer.momentum", o["momentum"], lo=0.0, hi=1.0, strict_hi=True)
+    check_number("optimizer.warmup", o["warmup"], lo=0, integer=True)
     for k in ("iters", "checkpoint_every"):
-        if not (isinstance(o[k], int) and not isinstance(o[k], bool) and o[k] >= 1):
-            raise ValueError(f"optimizer.{k} must be an integer >= 1, got {o[k]!r}")
+        check_number(f"optimizer.{k}", o[k], lo=1, integer=True)
+    if not isinstance(o["progress"], bool):
+        raise ValueError(f"optimizer.progress must be true or false, got {o['progress']!r}")
     c = cfg.cmaes()
     check_keys("[cmaes]", c, CMA_KEYS)
-    if not (c["sigma0"] > 0 and c["budget_factor"] > 0):
-        raise ValueError("cmaes.sigma0 and cmaes.budget_factor must be > 0")
+    if not isinstance(c["enabled"], bool):
+        raise ValueError(f"cmaes.enabled must be true or false, got {c['enabled']!r}")
+    for k in ("sigma0", "budget_factor"):
+        check_number(f"cmaes.{k}", c[k], lo=0.0, strict=True)
+    check_number("cmaes.popsize", c["popsize"], lo=0, integer=True, note=" (0 = pycma's default 4 + 3 ln D)")
+    if c["popsize"] == 1:
+        raise ValueError("cmaes.popsize must be 0 (pycma's default 4 + 3 ln D) or >= 2, got 1")
+    check_number("cmaes.seed", c["seed"], lo=0, integer=True)
+    check_number("cmaes.max_generations", c["max_generations"], lo=1, integer=True)
     if "paper" in raw:
         check_keys("[paper]", raw["paper"], PAPER_KEYS)
     obj = dict(raw["objective"])

@@ -1,7 +1,9 @@
 """`ftibvs-sweep SPEC --out DIR`: run or resume a sweep (see sweeps/runner.py).
 
 SPEC is a spec TOML file or the name of a shipped spec (sweeps/specs/NAME.toml).
-Rerunning the same command resumes an interrupted sweep (finished chunks are skipped).
+Rerunning the same command resumes an interrupted sweep (finished chunks are skipped);
+rerunning it with a larger ``--n`` grows a finished sweep (scenario i does not depend on
+n: its chunks are kept). Ctrl-C stops it with one line giving the command that resumes.
 On CPU, ``--devices N`` shards the batch over N host devices (one per core); it must be
 given before JAX initialises, which this CLI does for you (same as
 XLA_FLAGS=--xla_force_host_platform_device_count=N).
@@ -11,6 +13,7 @@ jax.distributed.initialize in each process (same command otherwise).
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 
 
@@ -18,7 +21,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
     ap.add_argument("spec", help="spec TOML path or shipped spec name")
     ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
-    ap.add_argument("--n", type=int, default=None, help="override the spec's n")
+    ap.add_argument("--n", type=int, default=None, help="override the spec's n (a larger n grows a finished sweep)")
+    ap.add_argument("--seed", type=int, default=None, help="override the spec's seed (another sweep)")
+    ap.add_argument("--duration", type=float, default=None, help="override [sim] duration (s; another sweep)")
     ap.add_argument("--chunk-size", type=int, default=None, help="scenarios per chunk (default: the spec's)")
     ap.add_argument("--devices", type=int, default=None, help="CPU host devices (one per core)")
     ap.add_argument("--no-plots", action="store_true", help="skip the figures")
@@ -42,8 +47,10 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from .runner import compare_controllers, run_sweep
     from .spec import load_spec
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        spec = load_spec(a.spec)
+        overrides = {k: v for k, v in (("seed", a.seed), ("sim.duration", a.duration)) if v is not None}
+        spec = load_spec(a.spec, overrides)
         names = a.controllers.split(",") if a.controllers else spec.controllers
         kw = dict(chunk_size=a.chunk_size, progress=not a.no_progress, n=a.n, plots=not a.no_plots)
         if names:
@@ -58,6 +65,10 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"ftibvs-sweep: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\nftibvs-sweep: interrupted; the finished chunks are kept in {a.out}; resume with: "
+              f"ftibvs-sweep {shlex.join(argv)}", file=sys.stderr)
+        return 130
     return 0
 
 

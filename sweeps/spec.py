@@ -162,16 +162,31 @@ class SweepSpec:
         return build_sweep(self, n)
 
 
-def load_spec(path_or_dict) -> SweepSpec:
-    """Read and check a sweep spec: a TOML path or an already-parsed dict.
+def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:
+    """Read and check a sweep spec: a TOML path, the name of a shipped spec
+    (sweeps/specs/NAME.toml) or an already-parsed dict.
 
+    ``overrides`` = {key or "table.key": value} replaces values of the file before the
+    checks (e.g. {"seed": 4, "sim.duration": 10.0}; the CLI's --seed, --duration).
     Every key is checked eagerly; an unknown key, a bad distribution, an empty range or an
     unknown path raises ValueError naming the key and the allowed values.
     """
     if isinstance(path_or_dict, SweepSpec):
-        return path_or_dict
+        if not overrides:
+            return path_or_dict
+        path_or_dict, src = path_or_dict.to_dict(), path_or_dict.source
+    else:
+        src = None
     d, path = read_config(path_or_dict, "sweep spec", Path(__file__).parent / "specs")
-    source = None if path is None else str(path)
+    for k, v in (overrides or {}).items():
+        table, _, key = k.rpartition(".")
+        if table:
+            if not isinstance(d.setdefault(table, {}), dict):
+                raise ValueError(f"cannot override {k}: [{table}] is not a table")
+            d[table][key] = v
+        else:
+            d[key] = v
+    source = str(path) if path is not None else src
     try:
         return _parse_spec(d, source)
     except ValueError as exc:

@@ -113,10 +113,14 @@ def _check(raw: dict, source) -> TuneConfig:
         t = raw.get(k)
         if t is None:
             continue
+        if not isinstance(t, dict):
+            raise ValueError(f"[{k}] must be a table")
         if "base" in t:
-            t["base"] = resolve_path(t["base"], source)
+            t["base"] = resolve_path(t["base"], source, f"{k}.base")
         if "scenarios" in t:
-            t["scenarios"] = [resolve_path(s, source) for s in t["scenarios"]]
+            if not isinstance(t["scenarios"], list):
+                raise ValueError(f"{k}.scenarios must be a list of scenario names or paths")
+            t["scenarios"] = [resolve_path(s, source, f"{k}.scenarios[{i}]") for i, s in enumerate(t["scenarios"])]
     cfg = TuneConfig(name=str(raw.get("name", Path(source).stem if source else "tune")), raw=raw, source=source)
     check_keys("[params]", raw["params"], PARAM_KEYS)
     o = cfg.optimizer()

@@ -135,7 +135,9 @@ def load_run(source, title: str | None = None) -> Run:
                 raise ValueError("a single array")
             rec = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        why = "holds pickled objects" if "pickle" in str(exc) else "not a NumPy .npz archive"
+        with open(p, "rb") as fh:
+            is_zip = fh.read(4) == b"PK\x03\x04"
+        why = "holds pickled objects" if is_zip and "pickle" in str(exc) else "not a NumPy .npz archive"
         raise ValueError(f"{p}: {why}: give the trajectory.npz that ftibvs simulate writes (or its folder)") from None
     toml_path = p.with_name("scenario.toml")
     meta: dict = {}

@@ -70,7 +70,14 @@ def check_leaves(leaves: dict, rows: np.ndarray | None = None, cfg=None) -> np.n
     ``leaves`` = {(table, leaf): [B, ...]} (or its ``rows``): ``fj.check_batch``, the
     core's own vectorised validation (the same checks as ``fj.validate_scenario``)."""
     L = {k: (v if rows is None else v[rows]) for k, v in leaves.items()}
-    return fj.check_batch(build_scenario(L), cfg if cfg is not None else fj.SimConfig())
+    R = next(iter(L.values())).shape[0]
+    if R == 0:
+        return np.zeros(0, dtype=object)
+    # padded to a power of two (>= 64) with copies of row 0: one compile per bucket, not per size
+    pos = np.zeros(max(64, 1 << (R - 1).bit_length()), np.int64)
+    pos[:R] = np.arange(R)
+    why = fj.check_batch(build_scenario({k: v[pos] for k, v in L.items()}), cfg if cfg is not None else fj.SimConfig())
+    return np.asarray(why)[:R]
 
 
 def _radii(key, d: dict, idx: np.ndarray, N: int) -> np.ndarray:

@@ -32,6 +32,7 @@ import json
 import math
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import jax
@@ -167,6 +168,13 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     if any(c.dtype == "float64" for c in plan.configs) and not jax.config.jax_enable_x64:
         raise ValueError('this sweep runs in float64 (sim.dtype): call jax.config.update("jax_enable_x64", True) '
                          'first (ftibvs-sweep does), or set [sim] dtype = "float32"')
+    rc = dict(spec.recheck or {})
+    if rc.get("float64") and jax.process_count() > 1:
+        raise ValueError("recheck.float64 runs on process 0 alone: not available under jax.distributed (run the "
+                         "sweep with near_margin flags only, then recheck the flagged scenarios in one process)")
+    if rc.get("float64") and not jax.config.jax_enable_x64:
+        raise ValueError('recheck.float64 re-runs scenarios in float64: call jax.config.update("jax_enable_x64", '
+                         'True) first (ftibvs-sweep does)')
     mesh = make_mesh(devices)
     n_dev = mesh.devices.size
     csize = effective_chunk_size(chunk_size, n_dev)
@@ -238,6 +246,8 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     for g, c, _ in plan.chunks(n, csize):
         _wait_for_chunk(out, g, c)
     table, report = assemble(plan, n, out, csize, h)
+    if any(c.dtype == "float32" for c in plan.configs):
+        _near_margin(table, plan, out, csize, h, mesh, rc, say)
     store.write_table(out, table)
     atomic_write(out / "sampling.json", summ.json_dumps(report))
     s = summ.summarize(table, SimpleNamespace(spec=spec, configs=plan.configs, report=report))
@@ -250,6 +260,57 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         from . import plots as pl
         pl.write_figures(table, None, out / "figures")
     return table
+
+
+def _near_margin(table: dict, plan: SweepPlan, out: Path, csize: int, h: str, mesh, rc: dict, say) -> None:
+    """Add the ``near_margin`` column of a float32 sweep (``sweeps.recheck``) and, with
+    ``recheck.float64``, replace the metrics of the flagged scenarios by their float64
+    run (``status_f32`` keeps the float32 status; ``recheck.npz`` caches the re-runs)."""
+    from .recheck import DELTA, near_margin
+    mins = np.stack([table[f"min_{k}"] for k in metrics.MARGIN_NAMES], axis=1)
+    flag = near_margin(table["status"], mins, float(rc.get("delta", DELTA)), rc.get("failures", "ambiguous"))
+    table["near_margin"] = flag
+    if not rc.get("float64"):
+        return
+    idx = np.flatnonzero(flag)
+    cache = out / "recheck.npz"
+    data = None
+    if cache.exists():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                if str(z["hash"]) == h and np.array_equal(z["index"], idx):
+                    data = {k: z[k] for k in z.files if k not in ("hash", "index")}
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+            data = None
+    if data is None:
+        say(f"recheck: re-running {idx.size} of {table['status'].size} float32 scenarios near a margin in float64")
+        shard = NamedSharding(mesh, PartitionSpec("batch"))
+        data = {}
+        grp = table["group"][idx]
+        for g in np.unique(grp):
+            gi = idx[grp == g]
+            cfg = plan.configs[int(g)].replace(dtype="float64")
+            fn = chunk_function(cfg, mesh)
+            for a in range(0, gi.size, csize):
+                sub = gi[a:a + csize]
+                leaves, _, keys, _ = plan.sample(sub)
+                pos = np.concatenate([np.arange(sub.size), np.full(-sub.size % mesh.devices.size, sub.size - 1)])
+                sc = build_scenario({k: np.asarray(v[pos], np.float64) for k, v in leaves.items()})
+                res = fn(jax.tree_util.tree_map(lambda x: global_array(x, shard), sc), global_array(keys[pos], shard),
+                         plan.controller)
+                for k in _CHUNK_KEYS:
+                    v = np.asarray(jax.device_get(res[k]))[:sub.size]
+                    buf = data.setdefault(k, np.zeros((idx.size,) + v.shape[1:], v.dtype))
+                    buf[np.searchsorted(idx, sub)] = v
+        if idx.size:
+            atomic_savez(cache, hash=np.asarray(h), index=idx, **data)
+    table["status_f32"] = table["status"].copy()
+    if idx.size:
+        new = _metrics_table(data, plan.configs, table["group"][idx])
+        for k, v in new.items():
+            col = np.array(table[k])          # (a writable copy)
+            col[idx] = v
+            table[k] = col
 
 
 def _wait_for(path: Path, timeout: float = 600.0):

@@ -45,7 +45,12 @@ TOP_KEYS = {
     "control": "control period (s) and delay (whole periods): static, one compile per group",
     "actuator": "actuator limits v_max (m/s), omega_max (rad/s)",
     "obstacle_field": "random obstacle fields: count, radius, placement, clearance, ...",
+    "recheck": "float32 verdicts near a margin (sweeps/recheck.py): float64 (re-run them in float64, default "
+               "false), delta (normalised margin, default 0.2), failures (\"ambiguous\" or \"all\")",
 }
+RECHECK_KEYS = {"float64": "re-run the flagged float32 scenarios in float64 (bool, default false)",
+                "delta": "near-margin threshold on margin / MARGIN_SCALES (number >= 0, default 0.2)",
+                "failures": '"ambiguous" (default: failures with a second margin near, or no margin) or "all"'}
 ON_INVALID = ("resample", "keep", "error")
 CAL_KEYS = {"focal": "relative error of a_m and a_n (one draw)", "a_m": "relative error of a_m",
             "a_n": "relative error of a_n", "m0": "offset of m0 (px)", "n0": "offset of n0 (px)",
@@ -102,6 +107,7 @@ class SweepSpec:
     control: dict | None = None
     actuator: dict | None = None
     obstacle_field: dict | None = None
+    recheck: dict | None = None
     source: str | None = None  # the spec file (base paths resolve relative to it)
 
     # -- derived --------------------------------------------------------------------
@@ -206,7 +212,7 @@ def _parse_spec(d: dict, source) -> SweepSpec:
             check_count(k, kw[k], 0 if k == "seed" else 1)
     if kw.get("on_invalid", "resample") not in ON_INVALID:
         raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {kw['on_invalid']!r}")
-    for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field"):
+    for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field", "recheck"):
         if k in kw and not isinstance(kw[k], dict):
             raise ValueError(f"[{k}] must be a table, got {kw[k]!r}")
     if not isinstance(kw.get("controllers", []), list):
@@ -261,6 +267,16 @@ def _parse_spec(d: dict, source) -> SweepSpec:
         control_configs(spec, cfg)            # every group's SimConfig: ValueError for a bad one
     if spec.obstacle_field is not None:
         _check_field(spec.obstacle_field, cfg)
+    if spec.recheck is not None:
+        r = spec.recheck
+        check_keys("[recheck]", r, RECHECK_KEYS)
+        if not isinstance(r.get("float64", False), bool):
+            raise ValueError(f"recheck.float64 must be true or false, got {r['float64']!r}")
+        d = r.get("delta", 0.2)
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < math.inf):
+            raise ValueError(f"recheck.delta must be a finite number >= 0 (a normalised margin), got {d!r}")
+        if r.get("failures", "ambiguous") not in ("ambiguous", "all"):
+            raise ValueError(f"recheck.failures must be 'ambiguous' or 'all', got {r['failures']!r}")
     return spec
 
 

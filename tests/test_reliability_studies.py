@@ -321,3 +321,32 @@ def test_animate_bad_npz(tmp_path, capsys, trajectory, damage, match):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "a.gif").exists()
+
+
+# ---------------------------------------------------------------- float32 near-margin recheck
+QUICK32 = {"name": "quick32", "base": "case1", "seed": 1, "n": 8, "chunk_size": 8,
+           "sim": {"duration": 1.0, "dtype": "float32"},
+           "calibration": {"focal": {"dist": "uniform", "low": -0.5, "high": 0.5},
+                           "n0": {"dist": "normal", "mean": 0.0, "std": 60.0}}}
+
+
+def test_float32_recheck_in_float64(tmp_path):
+    """Flags from the float32 run's own margins; rechecking every scenario gives exactly the
+    float64 sweep's verdicts and metrics (the float32 status kept in status_f32)."""
+    from sweeps.recheck import near_margin
+    t32 = _run(QUICK32, tmp_path / "a")
+    mins = np.stack([t32[f"min_{k}"] for k in ("boundary", "fov", "leader", "obstacle", "occlusion")], 1)
+    np.testing.assert_array_equal(t32["near_margin"], near_margin(t32["status"], mins))
+    assert 0 < t32["near_margin"].sum() and "status_f32" not in t32
+    t64 = _run({**QUICK32, "sim": {**QUICK32["sim"], "dtype": "float64"}}, tmp_path / "b")
+    assert "near_margin" not in t64
+    spec = {**QUICK32, "recheck": {"float64": True, "delta": 1e9, "failures": "all"}}
+    tr = _run(spec, tmp_path / "c")
+    assert tr["near_margin"].all() and (tmp_path / "c" / "recheck.npz").exists()
+    np.testing.assert_array_equal(tr["status_f32"], t32["status"])
+    for k in ("status", "event_time", "min_boundary", "rms_error_n"):
+        np.testing.assert_array_equal(tr[k], t64[k], err_msg=k)
+    again = _run(spec, tmp_path / "c")                                  # the cache is reused
+    np.testing.assert_array_equal(again["event_time"], tr["event_time"])
+    with pytest.raises(ValueError, match="recheck.failures must be 'ambiguous' or 'all'"):
+        load_spec({**QUICK32, "recheck": {"failures": "some"}})

@@ -182,10 +182,10 @@ def test_check_batch_agrees_with_validate_scenario(case2):
 SPEC = textwrap.dedent("""
     base = "case1"
     seed = 5
-    n = 48
+    n = 12
     chunk_size = 2
     [sim]
-    duration = 5.0
+    duration = 2.0
     dtype = "float64"
     [vary."robots.h"]
     dist = "uniform"
@@ -219,9 +219,10 @@ def resumed(tmp_path_factory, env):
     p.send_signal(signal.SIGKILL)
     p.wait()
     before = {q.name: q.read_bytes() for q in (a / "chunks").glob("*.npz")}
-    assert 1 <= len(before) < 24 and not (a / "results.csv").exists()
+    assert 1 <= len(before) < 6 and not (a / "results.csv").exists()
     r = subprocess.run(_cli(spec, a), env=env, cwd=ROOT, capture_output=True, timeout=120)
     assert r.returncode == 0, r.stderr.decode()
+    assert f"{len(before) * 2} of 12 scenarios already done" in r.stderr.decode()   # says where it resumed
     for name, data in before.items():       # finished chunks were kept, not rewritten
         assert (a / "chunks" / name).read_bytes() == data
     r2 = subprocess.run(_cli(spec, b), env=env, cwd=ROOT, capture_output=True, timeout=120)
@@ -230,14 +231,14 @@ def resumed(tmp_path_factory, env):
     return spec, a, b
 
 
-def test_resume_after_kill_then_sharded_and_distributed(resumed, env, tmp_path):
+def test_resume_after_kill_then_sharded_and_distributed(resumed, env, tmp_path, capsys):
     """One test over the one killed-and-resumed run of the module (``resumed``): under
     pytest-xdist, tests sharing a module fixture on different workers would each redo it."""
-    _resume_after_kill_is_identical(resumed, env, tmp_path)
+    _resume_after_kill_is_identical(resumed, env, tmp_path, capsys)
     _sharded_and_distributed_equal_one_device(resumed, env, tmp_path)
 
 
-def _resume_after_kill_is_identical(resumed, env, tmp_path):
+def _resume_after_kill_is_identical(resumed, env, tmp_path, capsys):
     spec, a, b = resumed
     assert (a / "results.csv").read_bytes() == (b / "results.csv").read_bytes()
     za, zb = np.load(a / "results.npz"), np.load(b / "results.npz")
@@ -247,11 +248,10 @@ def _resume_after_kill_is_identical(resumed, env, tmp_path):
     spec2 = tmp_path / "s2.toml"
     spec2.write_text(SPEC.replace("seed = 5", "seed = 6"))
     mtime = (a / "results.csv").stat().st_mtime_ns
-    r = subprocess.run(_cli(spec2, a), env=env, cwd=ROOT, capture_output=True, timeout=120)
-    assert r.returncode == 2 and "holds another sweep run" in r.stderr.decode()
+    from sweeps.cli import main       # in-process: the refusals come before any compile
+    assert main(_cli(spec2, a)[3:]) == 2 and "holds another sweep run" in capsys.readouterr().err
     assert (a / "results.csv").stat().st_mtime_ns == mtime
-    r = subprocess.run(_cli(spec, a, "--chunk-size", "3"), env=env, cwd=ROOT, capture_output=True, timeout=120)
-    assert r.returncode == 2 and "chunk_size = 2" in r.stderr.decode()
+    assert main(_cli(spec, a, "--chunk-size", "3")[3:]) == 2 and "chunk_size = 2" in capsys.readouterr().err
 
 
 def test_control_groups_compile_once_each():
@@ -311,5 +311,5 @@ def _sharded_and_distributed_equal_one_device(resumed, env, tmp_path):
     outs = [p.communicate(timeout=180) for p in procs]
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0, e.decode()[-3000:]
-    assert len(list((tmp_path / "dist" / "chunks").glob("*.p1of2.npz"))) == 12
+    assert len(list((tmp_path / "dist" / "chunks").glob("*.p1of2.npz"))) == 3
     assert (tmp_path / "dist" / "results.csv").read_bytes() == one

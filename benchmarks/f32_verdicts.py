@@ -81,33 +81,22 @@ def table_row(name, sw, out, delta):
             f"{(fixed == s64).mean():.3f} | {int(np.sum((fixed == 0) != (s64 == 0)))} |")
 
 
-def chattering(periods=(0.01, 0.001), duration=100.0):
-    """Case II, float64: where eta_s comes within 1e-3 of 0 after settling, and the
-    amplitude of the chattering there against T_c (the high-frequency part of e and of
-    the commanded omega_f: RMS of their period-to-period differences over the last 20 s)."""
-    import jax
+def chattering(periods=(0.01, 0.001)):
+    """Case II (100 s, float64): the period-2 component (chattering) of e and of the
+    commands, |x[k+1] - 2 x[k] + x[k-1]| / 4 per control instant, for each T_c: its
+    largest value, where (t, e there) and its median. Returns rows for ``main``'s table."""
     import ftibvs_jax as fj
     sc, cfg, _ = fj.load("case2")
     rows = []
     for T in periods:
-        c = cfg.replace(control_period=T, dt=min(cfg.dt, T), duration=duration, record_every=1)
-        r = fj.simulate(sc, c)
-        t = np.asarray(r.record["t"])
-        e = np.asarray(r.record["error"])
-        u = np.asarray(r.record["control"])
-        beta = np.asarray(r.record["beta"])
-        last = t >= duration - 20.0
-        de = np.diff(e[last], axis=0)
-        du = np.diff(u[last], axis=0)
-        width = 0.5 * (beta[:, 1::2] - beta[:, 0::2]) if beta.shape[1] == 4 else np.ones_like(e)
-        eta = e / np.where(np.isfinite(width) & (width > 0), width, 1.0)
-        near = (np.abs(eta) < 1e-3) & (t[:, None] > 10.0)
-        t_near = t[near.any(1)]
-        rows.append((T, int(r.status), float(np.sqrt(np.mean(de[:, 0] ** 2))), float(np.sqrt(np.mean(de[:, 1] ** 2))),
-                     float(np.sqrt(np.mean(du[:, 0] ** 2))), float(np.sqrt(np.mean(du[:, 1] ** 2))),
-                     float(np.max(np.abs(e[last]), axis=0)[1]), float(t_near[0]) if t_near.size else float("nan"),
-                     float(near.any(1).mean())))
-        jax.clear_caches()
+        r = fj.simulate(sc, cfg.replace(control_period=T, dt=min(cfg.dt, T), record_every=1))
+        t = np.asarray(r.record["t"])[1:-1]
+        for name, x in (("e_m (px)", r.record["error"][:, 0]), ("e_n (px)", r.record["error"][:, 1]),
+                        ("v_f (m/s)", r.record["control"][:, 0]), ("omega_f (rad/s)", r.record["control"][:, 1])):
+            x = np.asarray(x)
+            d2 = np.abs(x[2:] - 2 * x[1:-1] + x[:-2]) / 4
+            k = int(np.argmax(d2))
+            rows.append((T, name, float(d2[k]), float(t[k]), float(x[k + 1]), float(np.median(d2))))
     return rows
 
 
@@ -137,12 +126,11 @@ def main(argv=None) -> int:
         s, sw, out = _runs(spec, a.n, a.duration)
         print(table_row(name, sw, out, delta) + f"  <!-- {time.time() - t0:.0f} s -->", flush=True)
     if not a.no_chattering:
-        print("\nchattering near eta = 0, Case II, float64 (last 20 s of 100 s):")
-        print("| T_c (s) | status | RMS step of e_m (px) | of e_n (px) | of v_f (m/s) | of omega_f (rad/s) | "
-              "max abs e_n (px) | first t with abs(eta) < 1e-3 after 10 s | fraction of instants |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("\nchattering (period-2 component |x[k+1] - 2x[k] + x[k-1]| / 4), Case II, 100 s, float64:")
+        print("| T_c (s) | signal | largest | at t (s) | value there | median |")
+        print("|---|---|---|---|---|---|")
         for r in chattering():
-            print("| %g | %d | %.3g | %.3g | %.3g | %.3g | %.3g | %.1f | %.3f |" % r, flush=True)
+            print("| %g | %s | %.3g | %.2f | %.4g | %.3g |" % r, flush=True)
     return 0
 
 

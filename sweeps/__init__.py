@@ -1,14 +1,15 @@
 """Monte-Carlo sweeps and robustness studies of the FTIBVSC closed loop.
 
 Modules: ``sampling`` (distributions over scenario leaves, paths, random streams),
-``spec`` (the spec schema, ``load_spec``), ``build`` (sampling a whole sweep), ``runner``
+``spec`` (the spec schema, ``load_spec``), ``build`` (sampling any chunk of a sweep:
+``SweepPlan``; all of it: ``build_sweep``), ``recheck`` (float32 verdicts near a margin), ``runner``
 (sharded, chunked, resumable runs), ``store`` (the output folder), ``summary``, ``plots``,
 ``export`` (failures as replayable TOML), ``cli`` (``ftibvs-sweep SPEC --out DIR``).
 """
 from .sampling import (LeafPath, as_key, broadcast_number, broadcast_scenario, build_scenario, check_dist,
                        parse_path, path_key, sample_vary)
 from .spec import SweepSpec, load_spec
-from .build import Sweep, build_sweep
+from .build import Sweep, SweepPlan, build_sweep
 from .export import export_scenarios
 from .store import read_table
 from .summary import format_summary, summarize, wilson
@@ -27,6 +28,6 @@ def compare_controllers(spec, out_dir, names=None, **kw):
 
 
 __all__ = ["LeafPath", "as_key", "broadcast_number", "broadcast_scenario", "build_scenario", "check_dist",
-           "parse_path", "path_key", "sample_vary", "SweepSpec", "load_spec", "Sweep", "build_sweep",
+           "parse_path", "path_key", "sample_vary", "SweepSpec", "load_spec", "Sweep", "SweepPlan", "build_sweep",
            "export_scenarios", "read_table", "format_summary", "summarize", "wilson", "run_sweep",
            "compare_controllers"]

@@ -12,7 +12,8 @@ import numpy as np
 
 import ftibvs_jax as fj
 
-from .build import build_sweep
+from .build import SweepPlan
+from .sampling import build_scenario
 from .spec import SweepSpec, load_spec
 
 
@@ -26,15 +27,23 @@ def export_scenarios(spec, out_dir, indices=None, table=None, max_failures: int 
         status = np.asarray(table["status"])
         indices = np.flatnonzero(status != 0)[:max_failures]
         n = len(status) if n is None else n
-    sw = build_sweep(spec, n)
+    n = spec.n if n is None else n
+    indices = [int(j) for j in indices]
+    for i in indices:
+        if not 0 <= i < n:
+            raise ValueError(f"scenario index {i} out of range [0, {n})")
+    plan = SweepPlan(spec)       # only the exported scenarios are sampled (scenario i depends on i only)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for i in (int(j) for j in indices):
-        if not 0 <= i < sw.n:
-            raise ValueError(f"scenario index {i} out of range [0, {sw.n})")
-        sc = fj.unbatched(sw.scenarios, i)
-        cfg = sw.configs[int(sw.group[i])].replace(record_every=1)
+    if not indices:
+        return paths
+    leaves, _, _, _ = plan.sample(np.asarray(indices))
+    batch = build_scenario(leaves)
+    groups = plan.groups(np.asarray(indices))
+    for j, i in enumerate(indices):
+        sc = fj.unbatched(batch, j)
+        cfg = plan.configs[int(groups[j])].replace(record_every=1)
         status = "" if table is None else fj.STATUS_NAMES[int(np.asarray(table["status"])[i])]
         meta = {"name": f"{spec.name}_{i:06d}",
                 "description": f"scenario {i} of sweep {spec.name!r}" + (f" (status in the sweep: {status})" if status else "")}

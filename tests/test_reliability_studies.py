@@ -350,3 +350,52 @@ def test_float32_recheck_in_float64(tmp_path):
     np.testing.assert_array_equal(again["event_time"], tr["event_time"])
     with pytest.raises(ValueError, match="recheck.failures must be 'ambiguous' or 'all'"):
         load_spec({**QUICK32, "recheck": {"failures": "some"}})
+
+
+# ---------------------------------------------------------------- hostile study configs (hypothesis)
+from hypothesis import HealthCheck, given, settings                     # noqa: E402
+from hypothesis import strategies as st                                  # noqa: E402
+
+HOSTILE = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 20, 10 ** 20),
+                    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+                    st.lists(st.integers(-3, 3), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+SWEEP_KEYS = ["n", "seed", "chunk_size", "max_attempts", "on_invalid", "base", "sim.duration", "sim.dtype",
+              "vary.robots.h", "vary.robots.h.low", "vary.robots.h.mode", "vary.robots.h.dist", "noise.pixel",
+              "control.period", "recheck.delta", "recheck.float64", "obstacle_field.count", "calibration.focal"]
+TUNE_KEYS = ["optimizer.lr", "optimizer.momentum", "optimizer.iters", "optimizer.warmup", "optimizer.clip",
+             "optimizer.progress", "cmaes.popsize", "cmaes.sigma0", "cmaes.seed", "cmaes.enabled",
+             "cmaes.max_generations", "train.base", "train.n"]
+
+
+def _put(d, path, v):
+    keys = path.split(".")
+    if keys[0] == "vary":
+        keys = ["vary", ".".join(keys[1:3])] + keys[3:]
+    for k in keys[:-1]:
+        d = d.setdefault(k, {}) if isinstance(d.get(k, {}), dict) else {}
+    d[keys[-1]] = v
+
+
+@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(SWEEP_KEYS), HOSTILE), min_size=1, max_size=3))
+def test_hostile_sweep_specs_are_valueerrors(edits):
+    d = copy.deepcopy(TINY)
+    for k, v in edits:
+        _put(d, k, v)
+    try:
+        load_spec(d)
+    except ValueError:
+        pass
+
+
+@settings(max_examples=40, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(TUNE_KEYS), HOSTILE), min_size=1, max_size=2))
+def test_hostile_tuning_configs_are_valueerrors(edits):
+    from tuning.config import load_config
+    d = copy.deepcopy(TUNE)
+    for k, v in edits:
+        _put(d, k, v)
+    try:
+        load_config(d)
+    except ValueError:
+        pass

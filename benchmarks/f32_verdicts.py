@@ -91,12 +91,16 @@ def chattering(periods=(0.01, 0.001)):
     for T in periods:
         r = fj.simulate(sc, cfg.replace(control_period=T, dt=min(cfg.dt, T), record_every=1))
         t = np.asarray(r.record["t"])[1:-1]
-        for name, x in (("e_m (px)", r.record["error"][:, 0]), ("e_n (px)", r.record["error"][:, 1]),
+        e, b = np.asarray(r.record["error"]), np.asarray(r.record["beta"])
+        with np.errstate(all="ignore"):      # eq. (32): eta = ln((e - b_L) / (b_H - e))
+            eta = np.stack([np.log((e[:, s] - b[:, 2 * s]) / (b[:, 2 * s + 1] - e[:, s])) for s in (0, 1)], 1)
+        for name, x in (("e_m (px)", e[:, 0]), ("e_n (px)", e[:, 1]),
                         ("v_f (m/s)", r.record["control"][:, 0]), ("omega_f (rad/s)", r.record["control"][:, 1])):
             x = np.asarray(x)
             d2 = np.abs(x[2:] - 2 * x[1:-1] + x[:-2]) / 4
             k = int(np.argmax(d2))
-            rows.append((T, name, float(d2[k]), float(t[k]), float(x[k + 1]), float(np.median(d2))))
+            rows.append((T, name, float(d2[k]), float(t[k]), float(x[k + 1]), float(eta[k + 1, 0]),
+                         float(eta[k + 1, 1]), float(np.median(d2))))
     return rows
 
 
@@ -127,10 +131,10 @@ def main(argv=None) -> int:
         print(table_row(name, sw, out, delta) + f"  <!-- {time.time() - t0:.0f} s -->", flush=True)
     if not a.no_chattering:
         print("\nchattering (period-2 component |x[k+1] - 2x[k] + x[k-1]| / 4), Case II, 100 s, float64:")
-        print("| T_c (s) | signal | largest | at t (s) | value there | median |")
-        print("|---|---|---|---|---|---|")
+        print("| T_c (s) | signal | largest | at t (s) | value there | eta_m there | eta_n there | median |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in chattering():
-            print("| %g | %s | %.3g | %.2f | %.4g | %.3g |" % r, flush=True)
+            print("| %g | %s | %.3g | %.2f | %.4g | %.3g | %.3g | %.3g |" % r, flush=True)
     return 0
 
 

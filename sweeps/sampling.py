@@ -212,7 +212,7 @@ def check_dist(path: str, table: Any, shape: tuple = ()) -> dict:
         raise ValueError(f"vary.{path} must be a table like {{dist = \"uniform\", low = .., high = ..}}, "
                          f"got {table!r}")
     dist = table.get("dist")
-    if dist not in DISTS:
+    if not isinstance(dist, str) or dist not in DISTS:
         raise ValueError(f"vary.{path}.dist must be one of {sorted(DISTS)}, got {dist!r}")
     allowed = set(DISTS[dist]) | set(_OPTIONAL.get(dist, ())) | {"dist"}
     bad = set(table) - allowed

@@ -353,7 +353,7 @@ def test_float32_recheck_in_float64(tmp_path):
 
 
 # ---------------------------------------------------------------- hostile study configs (hypothesis)
-from hypothesis import HealthCheck, given, settings                     # noqa: E402
+from hypothesis import HealthCheck, example, given, settings            # noqa: E402
 from hypothesis import strategies as st                                  # noqa: E402
 
 HOSTILE = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 20, 10 ** 20),
@@ -376,8 +376,10 @@ def _put(d, path, v):
     d[keys[-1]] = v
 
 
-@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.sampled_from(SWEEP_KEYS), HOSTILE), min_size=1, max_size=3))
+@example([("vary.robots.h.dist", [])])       # was a TypeError (a list is not hashable)
 def test_hostile_sweep_specs_are_valueerrors(edits):
     d = copy.deepcopy(TINY)
     for k, v in edits:
@@ -388,7 +390,8 @@ def test_hostile_sweep_specs_are_valueerrors(edits):
         pass
 
 
-@settings(max_examples=40, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.sampled_from(TUNE_KEYS), HOSTILE), min_size=1, max_size=2))
 def test_hostile_tuning_configs_are_valueerrors(edits):
     from tuning.config import load_config

@@ -21,7 +21,7 @@ import ftibvs_jax as fj
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
-from .sampling import check_dist, parse_path
+from .sampling import SAMPLER_VERSION, check_dist, check_vary, parse_path
 
 if TYPE_CHECKING:
     from .build import Sweep
@@ -45,7 +45,12 @@ TOP_KEYS = {
     "control": "control period (s) and delay (whole periods): static, one compile per group",
     "actuator": "actuator limits v_max (m/s), omega_max (rad/s)",
     "obstacle_field": "random obstacle fields: count, radius, placement, clearance, ...",
+    "recheck": "float32 verdicts near a margin (sweeps/recheck.py): float64 (re-run them in float64, default "
+               "false), delta (normalised margin, default 0.2), failures (\"ambiguous\" or \"all\")",
 }
+RECHECK_KEYS = {"float64": "re-run the flagged float32 scenarios in float64 (bool, default false)",
+                "delta": "near-margin threshold on margin / MARGIN_SCALES (number >= 0, default 0.2)",
+                "failures": '"ambiguous" (default: failures with a second margin near, or no margin) or "all"'}
 ON_INVALID = ("resample", "keep", "error")
 CAL_KEYS = {"focal": "relative error of a_m and a_n (one draw)", "a_m": "relative error of a_m",
             "a_n": "relative error of a_n", "m0": "offset of m0 (px)", "n0": "offset of n0 (px)",
@@ -65,6 +70,14 @@ FIELD_KEYS = {
     "mode": '"replace" (default) the base obstacles, or "add" to them',
     "path_step": "sampling step of the leader's path (s, default 0.05)",
 }
+def check_count(where: str, v, lo: int = 1) -> int:
+    """``v`` if it is an integer in [lo, 2^32] (``n``, ``chunk_size``, ``seed``, ...; booleans
+    are not integers); else ValueError naming ``where`` and the range."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 2 ** 32:
+        raise ValueError(f"{where} must be an integer in [{lo}, 2^32], got {v!r}")
+    return int(v)
+
+
 def as_dist(where: str, v, shape=(), list_is="grid") -> dict:
     """A checked distribution from a number (fixed), a list (grid/choice of values) or a table."""
     if isinstance(v, dict):
@@ -94,6 +107,7 @@ class SweepSpec:
     control: dict | None = None
     actuator: dict | None = None
     obstacle_field: dict | None = None
+    recheck: dict | None = None
     source: str | None = None  # the spec file (base paths resolve relative to it)
 
     # -- derived --------------------------------------------------------------------
@@ -128,13 +142,15 @@ class SweepSpec:
             raise ValueError(f"[controller]: {exc}; allowed: name, freeze_h, no_observer, no_obstacles, linear") from None
 
     def canonical(self) -> dict:
-        """Everything that determines the results (not chunk_size, not the file name)."""
+        """Everything that determines the results of scenario i (not n: a larger n keeps the
+        first n scenarios; not chunk_size, not the file name)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for k in ("chunk_size", "source", "description"):
+        for k in ("chunk_size", "source", "description", "n"):   # n may grow (prefix-stable sampling)
             d.pop(k)
         sc, cfg, _ = self.load_base()
         d["base"] = fj.dumps(sc, cfg)
         d["jax"] = jax.__version__
+        d["sampler"] = SAMPLER_VERSION
         return d
 
     def hash(self) -> str:
@@ -152,16 +168,31 @@ class SweepSpec:
         return build_sweep(self, n)
 
 
-def load_spec(path_or_dict) -> SweepSpec:
-    """Read and check a sweep spec: a TOML path or an already-parsed dict.
+def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:
+    """Read and check a sweep spec: a TOML path, the name of a shipped spec
+    (sweeps/specs/NAME.toml) or an already-parsed dict.
 
+    ``overrides`` = {key or "table.key": value} replaces values of the file before the
+    checks (e.g. {"seed": 4, "sim.duration": 10.0}; the CLI's --seed, --duration).
     Every key is checked eagerly; an unknown key, a bad distribution, an empty range or an
     unknown path raises ValueError naming the key and the allowed values.
     """
     if isinstance(path_or_dict, SweepSpec):
-        return path_or_dict
+        if not overrides:
+            return path_or_dict
+        path_or_dict, src = path_or_dict.to_dict(), path_or_dict.source
+    else:
+        src = None
     d, path = read_config(path_or_dict, "sweep spec", Path(__file__).parent / "specs")
-    source = None if path is None else str(path)
+    for k, v in (overrides or {}).items():
+        table, _, key = k.rpartition(".")
+        if table:
+            if not isinstance(d.setdefault(table, {}), dict):
+                raise ValueError(f"cannot override {k}: [{table}] is not a table")
+            d[table][key] = v
+        else:
+            d[key] = v
+    source = str(path) if path is not None else src
     try:
         return _parse_spec(d, source)
     except ValueError as exc:
@@ -177,11 +208,11 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     kw = {k: d[k] for k in d}
     kw.setdefault("name", Path(source).stem if source else "sweep")
     for k in ("n", "seed", "chunk_size", "max_attempts"):
-        if k in kw and (not isinstance(kw[k], int) or isinstance(kw[k], bool) or kw[k] < (0 if k == "seed" else 1)):
-            raise ValueError(f"{k} must be an integer >= {0 if k == 'seed' else 1}, got {kw[k]!r}")
+        if k in kw:
+            check_count(k, kw[k], 0 if k == "seed" else 1)
     if kw.get("on_invalid", "resample") not in ON_INVALID:
         raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {kw['on_invalid']!r}")
-    for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field"):
+    for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field", "recheck"):
         if k in kw and not isinstance(kw[k], dict):
             raise ValueError(f"[{k}] must be a table, got {kw[k]!r}")
     if not isinstance(kw.get("controllers", []), list):
@@ -196,8 +227,7 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     if "record_every" in spec.sim and spec.sim["record_every"] != 0:
         raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
     for p, t in spec.vary.items():
-        lp = parse_path(p, sc)
-        check_dist(lp.text, t, lp.shape)
+        check_vary(parse_path(p, sc), t)
     seen = {}
     for p in spec.vary:
         for e in parse_path(p, sc).elements():
@@ -237,6 +267,16 @@ def _parse_spec(d: dict, source) -> SweepSpec:
         control_configs(spec, cfg)            # every group's SimConfig: ValueError for a bad one
     if spec.obstacle_field is not None:
         _check_field(spec.obstacle_field, cfg)
+    if spec.recheck is not None:
+        r = spec.recheck
+        check_keys("[recheck]", r, RECHECK_KEYS)
+        if not isinstance(r.get("float64", False), bool):
+            raise ValueError(f"recheck.float64 must be true or false, got {r['float64']!r}")
+        d = r.get("delta", 0.2)
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < math.inf):
+            raise ValueError(f"recheck.delta must be a finite number >= 0 (a normalised margin), got {d!r}")
+        if r.get("failures", "ambiguous") not in ("ambiguous", "all"):
+            raise ValueError(f"recheck.failures must be 'ambiguous' or 'all', got {r['failures']!r}")
     return spec
 
 

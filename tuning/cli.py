@@ -148,12 +148,13 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
     from .evaluate import evaluate, format_tables, write_figures, write_tuned_scenarios
     from ftibvs_jax.study import atomic_write, provenance
 
-    from .config import load_config
+    from .config import check_iters, load_config
     from .problem import build_problem
     from .train import prepare_out, train
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     config = load_config(config)
+    check_iters(iters)
     out = Path(out)
     if prepare_out(out, config):  # fails early for a folder of another run
         note = _resume_note(out, config, iters)

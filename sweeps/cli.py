@@ -13,13 +13,14 @@ jax.distributed.initialize in each process (same command otherwise).
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 
 
 def main(argv=None) -> int:
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
+    from ftibvs_jax.study import add_version, run_main
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
+    add_version(ap)
     ap.add_argument("spec", help="spec TOML path or shipped spec name")
     ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
     ap.add_argument("--n", type=int, default=None, help="override the spec's n (a larger n grows a finished sweep)")
@@ -50,8 +51,8 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from .runner import compare_controllers, run_sweep
     from .spec import load_spec
-    argv = sys.argv[1:] if argv is None else list(argv)
-    try:
+
+    def body():
         overrides = {k: v for k, v in (("seed", a.seed), ("sim.duration", a.duration)) if v is not None}
         spec = load_spec(a.spec, overrides)
         names = a.controllers.split(",") if a.controllers else spec.controllers
@@ -65,14 +66,8 @@ def main(argv=None) -> int:
                 paths = export_scenarios(spec, f"{a.out}/failures", table=table, max_failures=a.export_failures,
                                          n=a.n)
                 print("\n".join(["exported:"] + paths))
-    except ValueError as exc:
-        print(f"ftibvs-sweep: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\nftibvs-sweep: interrupted; the finished chunks are kept in {a.out}; resume with: "
-              f"ftibvs-sweep {shlex.join(argv)}", file=sys.stderr)
-        return 130
-    return 0
+    # a ValueError is one line and exit 2; Ctrl-C one line with the command that resumes (exit 130)
+    return run_main("ftibvs-sweep", body, argv, resumable=True)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import ftibvs_jax as fj
 from ftibvs_jax import metrics
-from ftibvs_jax.study import Progress, atomic_savez, atomic_write
+from ftibvs_jax.study import Progress, atomic_savez, atomic_write, provenance
 
 from . import store
 from .build import SweepPlan, merge_reports
@@ -251,6 +251,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     store.write_table(out, table)
     atomic_write(out / "sampling.json", summ.json_dumps(report))
     s = summ.summarize(table, SimpleNamespace(spec=spec, configs=plan.configs, report=report))
+    s["provenance"] = provenance(config=spec.to_dict(), seeds={"seed": spec.seed})
     atomic_write(out / "summary.json", summ.json_dumps(s))
     text = summ.format_summary(s)
     atomic_write(out / "summary.txt", text)

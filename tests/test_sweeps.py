@@ -12,6 +12,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -244,6 +245,8 @@ def _resume_after_kill_is_identical(resumed, env, tmp_path, capsys):
     za, zb = np.load(a / "results.npz"), np.load(b / "results.npz")
     for k in zb.files:
         np.testing.assert_array_equal(za[k], zb[k])
+    prov = json.loads((a / "summary.json").read_text())["provenance"]   # the study's record of what ran
+    assert prov["seeds"] == {"seed": 5} and prov["config"]["seed"] == 5 and prov["jax"] == jax.__version__
     # a different sweep in the same folder is refused, nothing is touched
     spec2 = tmp_path / "s2.toml"
     spec2.write_text(SPEC.replace("seed = 5", "seed = 6"))

@@ -101,9 +101,12 @@ def test_no_obstacles_ablation_matches_reference_with_k_zero():
 
 @pytest.mark.parametrize("name", list(baselines.controllers()))
 def test_every_controller_runs_under_jit_vmap_grad(name):
+    # Case I: the same code paths as Case II's minus the obstacle terms, and a smaller
+    # program to compile (the obstacle paths are exercised by the tests above)
     c = baselines.get(name)
-    cfg = CFG.replace(duration=1.0, record_every=0)
-    batch = fj.stack([SC, SC.replace(robots=SC.robots.replace(h=np.asarray(0.33)))])
+    sc, cfg, _ = fj.load("case1")
+    cfg = cfg.replace(duration=1.0, record_every=0)
+    batch = fj.stack([sc, sc.replace(robots=sc.robots.replace(h=np.asarray(0.33)))])
     res = fj.simulate_batch(batch, cfg, c)
     assert res.status.shape == (2,)
     if name not in ("ibvs", "linear"):  # the other ablations share linear's code path; grad compiles are slow
@@ -111,10 +114,9 @@ def test_every_controller_runs_under_jit_vmap_grad(name):
 
     def cost(scale):
         if isinstance(c, baselines.ClassicalIBVS):
-            ctl = c.replace(lam=c.lam * scale)
-            s = SC
+            ctl, s = c.replace(lam=c.lam * scale), sc
         else:
-            ctl, s = c, SC.replace(gains=SC.gains.replace(K1=SC.gains.K1 * scale))
+            ctl, s = c, sc.replace(gains=sc.gains.replace(K1=sc.gains.K1 * scale))
         _, run, _ = fj.rollout(s, cfg, ctl)
         return run.get("ise_m") + run.get("ise_n")
 
@@ -128,5 +130,6 @@ def test_unknown_controller_name():
 
 
 def test_controller_parameters_follow_the_simulation_dtype():
-    res = fj.simulate(SC, CFG.replace(dtype="float32", duration=1.0), baselines.ibvs())
+    sc, cfg, _ = fj.load("case1")
+    res = fj.simulate(sc, cfg.replace(dtype="float32", duration=1.0), baselines.ibvs())
     assert res.record["control"].dtype == np.float32 and res.record["follower"].dtype == np.float32

@@ -19,6 +19,7 @@ def mk(sc, **tables):
 
 CASE1, CFG1, _ = fj.load("case1")
 CASE2, CFG2, _ = fj.load("case2")
+CASE1_2SEG = mk(CASE1, leader=dict(t=[0, 30], v=[1, 1], omega=[0.1, 0.1]))  # Case I's leader as two segments
 ONE_OBST = mk(CASE1, obstacles=dict(centers=[[0.0, 40.0]], radii=[0.1]))  # far away, same shape as the occlusion case
 
 # name -> (scenario, config, controller, nominal scenario of the same shapes)
@@ -31,7 +32,7 @@ CASES = {
             CFG1.replace(control_period=0.5, duration=2.0), None, CASE1),
     # once the tube is narrow, the leader speeds up beyond the follower's actuator limit
     "boundary": (mk(CASE1, robots=dict(v_max=1.5), leader=dict(t=[0, 30], v=[1, 5], omega=[0.1, 0.1])),
-                 CFG1.replace(duration=40.0), None, mk(CASE1, leader=dict(t=[0, 30], v=[1, 1], omega=[0.1, 0.1]))),
+                 CFG1.replace(duration=40.0), None, CASE1_2SEG),
     # n_min below the collision bound (as in Sec. V): the leader reverses into the follower
     "collision_leader": (mk(CASE1, robots=dict(v_max=0.01), boundary=dict(n_min=100, beta0=[-480, 160, -60, 40]),
                             leader=dict(t=[0], v=[-3], omega=[0])),
@@ -42,8 +43,9 @@ CASES = {
     "occlusion": (mk(CASE1, obstacles=dict(centers=[[10 * np.sin(1.0) * 0.95, 10 - 10 * np.cos(1.0) * 0.95 - 0.5]],
                                             radii=[0.1])),
                   CFG1.replace(duration=20.0), fj.FTIBVSC(no_obstacles=True), ONE_OBST),
-    # gains that overflow float64
-    "nonfinite": (mk(CASE1, gains=dict(K1=[1e308, 1e308], K2=[1e308, 1e308])), CFG1.replace(duration=1.0), None, CASE1),
+    # gains that overflow float64 (the config of "boundary": the same compiled programs)
+    "nonfinite": (mk(CASE1_2SEG, gains=dict(K1=[1e308, 1e308], K2=[1e308, 1e308])), CFG1.replace(duration=40.0), None,
+                  CASE1_2SEG),
 }
 
 

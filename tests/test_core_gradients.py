@@ -1,5 +1,7 @@
 """jax.grad of a tracking cost w.r.t. every gain against float64 central finite
 differences, and finite gradients through failures."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,11 +33,19 @@ def _cost_fn(sc, cfg):
     return cost
 
 
-def _check(name, duration, rtol=1e-5, checkpoint=False):
+@functools.lru_cache(maxsize=None)
+def _grad(name, duration, checkpoint):
+    """(scenario, jitted gradient of the cost w.r.t. log gains): one compilation per
+    (name, duration, checkpoint) for the whole module."""
     sc, cfg, _ = fj.load(name)
     cfg = cfg.replace(duration=duration, record_every=0, checkpoint=checkpoint)
+    return sc, cfg, jax.jit(jax.grad(_cost_fn(sc, cfg)))
+
+
+def _check(name, duration, rtol=1e-5, checkpoint=False):
+    sc, cfg, grad = _grad(name, duration, checkpoint)
     x0 = jnp.log(_flat(sc.gains))
-    g = np.asarray(jax.jit(jax.grad(_cost_fn(sc, cfg)))(x0))
+    g = np.asarray(grad(x0))
     assert np.all(np.isfinite(g))
     h = 1e-5
     # all 2n perturbed rollouts in one vmapped call (one compilation)
@@ -61,12 +71,12 @@ def test_grad_case2_with_an_active_obstacle_matches_finite_differences():
 
 
 def test_checkpointed_gradient_equals_plain():
-    sc, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=3.0, record_every=0)
+    # Case I (the plain gradient is the one compiled for its finite-difference test): the
+    # rematerialised record blocks do not depend on the obstacle terms
+    sc, _, plain = _grad("case1", 5.0, False)
+    _, _, ckpt = _grad("case1", 5.0, True)
     x0 = jnp.log(_flat(sc.gains))
-    g1 = jax.grad(_cost_fn(sc, cfg))(x0)
-    g2 = jax.grad(_cost_fn(sc, cfg.replace(checkpoint=True)))(x0)
-    np.testing.assert_allclose(g1, g2, rtol=1e-10)
+    np.testing.assert_allclose(plain(x0), ckpt(x0), rtol=1e-10)
 
 
 def test_gradient_finite_through_failures_in_a_batch():
@@ -82,13 +92,13 @@ def test_gradient_finite_through_failures_in_a_batch():
         st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(b)
         return run.get("ise_m") + run.get("ise_n"), st.status
 
-    jac = jax.jit(jax.jacrev(lambda k, b: cost(k, b)[0]))
-    status = np.asarray(jax.jit(cost)(sc.gains.K1, batch)[1])
+    jac = jax.jit(jax.jacrev(cost, has_aux=True))  # the status comes out of the same compiled program
+    J, status = jac(jnp.asarray(sc.gains.K1), batch)
+    J, status = np.asarray(J), np.asarray(status)
     assert status[0] == 0 and status[1] != 0
-    J = np.asarray(jac(jnp.asarray(sc.gains.K1), batch))
     assert np.all(np.isfinite(J)) and np.any(J[1] != 0)
     # the same compiled function on a failure-free batch of the same shape
-    J_ok = np.asarray(jac(jnp.asarray(sc.gains.K1), fj.stack([sc, sc])))
+    J_ok = np.asarray(jac(jnp.asarray(sc.gains.K1), fj.stack([sc, sc]))[0])
     np.testing.assert_allclose(J[0], J_ok[0], rtol=1e-12)
 
 

@@ -69,12 +69,14 @@ def test_jit_vmap_eager_agree_and_no_recompile():
     n_compiled = api._single._cache_size()
     fj.simulate(scs[1], cfg)  # new leaf values, same shapes: no retrace
     assert api._single._cache_size() == n_compiled
+    # eager (op by op) against the first instants of the compiled run (the scan computes the
+    # same steps whatever its length; a shorter compiled run would be one more compilation)
     with jax.disable_jit():
-        eager = fj.rollout(scs[0], cfg.replace(duration=0.2))[2]
-    jitted = fj.simulate(scs[0], cfg.replace(duration=0.2)).record
+        eager = fj.rollout(scs[0], cfg.replace(duration=0.05))[2]
+    n = len(eager["error"])
     for k in KEYS:
-        np.testing.assert_allclose(np.asarray(eager[k]), jitted[k], rtol=1e-12, atol=1e-12)
-    for B in (1, 3, 6):
+        np.testing.assert_allclose(np.asarray(eager[k]), singles[0].record[k][:n], rtol=1e-12, atol=1e-12)
+    for B in (1, 6):
         res = fj.simulate_batch(fj.stack(scs[:B]), cfg)
         for i in range(B):
             for k in KEYS:
@@ -91,7 +93,7 @@ def test_metrics_only_mode_equals_full_mode():
     sc, cfg, _ = fj.load("case2")
     cfg = cfg.replace(duration=15.0)
     full = fj.simulate(sc, cfg)
-    for every in (0, 7, 100):
+    for every in (0, 7):  # 0: metrics only (blocks of 100); 7: a block size that does not divide K
         other = fj.simulate(sc, cfg.replace(record_every=every))
         for a, b in zip(jax.tree_util.tree_leaves(full.metrics), jax.tree_util.tree_leaves(other.metrics)):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)

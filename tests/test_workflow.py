@@ -250,11 +250,13 @@ def test_to_frame_without_pandas_says_how_to_install(monkeypatch):
 # ---------------------------------------------------------------- the command lines
 def _mains():
     import falsify.cli
+    import sweeps.cli
     import tuning.cli
-    return {"ftibvs": cli.main, "ftibvs-tune": tuning.cli.main, "ftibvs-falsify": falsify.cli.main}
+    return {"ftibvs": cli.main, "ftibvs-sweep": sweeps.cli.main, "ftibvs-tune": tuning.cli.main,
+            "ftibvs-falsify": falsify.cli.main}
 
 
-@pytest.mark.parametrize("prog", ["ftibvs", "ftibvs-tune", "ftibvs-falsify"])
+@pytest.mark.parametrize("prog", ["ftibvs", "ftibvs-sweep", "ftibvs-tune", "ftibvs-falsify"])
 def test_version_on_every_command(prog, capsys):
     with pytest.raises(SystemExit) as e:
         _mains()[prog](["--version"])

@@ -40,20 +40,24 @@ def test_site_builds_strict(tmp_path):
 
 @needs_mkdocs
 def test_strict_build_fails_on_a_broken_link(tmp_path):
+    """The project's validation settings turn a broken anchor into a failed build. A
+    two-page site with them (no API page: mkdocstrings is what makes a build slow, and
+    the full build above covers it)."""
     import yaml
     cfg = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
-    shutil.copytree(ROOT / "docs", tmp_path / "docs")
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "design.md").write_text("# Design\n\n## 1. What is simulated\n\ntext\n", encoding="utf-8")
     (tmp_path / "docs" / "index.md").write_text("# x\n\n[broken](design.md#no-such-section)\n", encoding="utf-8")
-    cfg["docs_dir"] = str(tmp_path / "docs")
-    for ext in cfg["markdown_extensions"]:
-        if isinstance(ext, dict) and "pymdownx.snippets" in ext:
-            ext["pymdownx.snippets"]["base_path"] = [str(ROOT)]
-    for plug in cfg["plugins"]:
-        if isinstance(plug, dict) and "mkdocstrings" in plug:
-            plug["mkdocstrings"]["handlers"]["python"]["paths"] = [str(ROOT)]
-    (tmp_path / "mkdocs.yml").write_text(yaml.safe_dump(cfg))
+    small = {"site_name": "x", "docs_dir": str(tmp_path / "docs"), "validation": cfg["validation"],
+             "nav": ["index.md", "design.md"],
+             "markdown_extensions": [e for e in cfg["markdown_extensions"] if not (isinstance(e, dict) and "pymdownx.snippets" in e)]}
+    (tmp_path / "mkdocs.yml").write_text(yaml.safe_dump(small))
     p = _build(tmp_path / "mkdocs.yml", tmp_path / "site")
     assert p.returncode != 0 and "no-such-section" in p.stderr
+    # and the same two pages with a valid anchor build
+    (tmp_path / "docs" / "index.md").write_text("# x\n\n[ok](design.md#1-what-is-simulated)\n", encoding="utf-8")
+    p = _build(tmp_path / "mkdocs.yml", tmp_path / "site")
+    assert p.returncode == 0, p.stderr[-2000:]
 
 
 def test_paths_named_in_the_docs_exist():

@@ -16,12 +16,15 @@ import pytest
 import ftibvs_jax as fj
 from ftibvs_jax import baselines, sim
 
-SC, CFG, _ = fj.load("case2")
+# Case I: the range check and the freeze do not depend on the obstacle terms, and its
+# program compiles faster than Case II's
+SC, CFG, _ = fj.load("case1")
 CFG = CFG.replace(duration=0.5, record_every=1)
 
 
-def _cost(lam, controller_of=lambda lam: baselines.ClassicalIBVS(lam=lam, h_assumed=jnp.asarray(0.2))):
-    st, run, _ = fj.rollout(SC, CFG, controller_of(lam))
+@jax.jit
+def _cost(lam):
+    st, run, _ = fj.rollout(SC, CFG, baselines.ClassicalIBVS(lam=lam, h_assumed=jnp.asarray(0.2)))
     return run.get("ise_m") + run.get("ise_n") + run.get("effort"), st
 
 
@@ -33,7 +36,7 @@ def test_huge_command_is_a_control_range_event_with_finite_gradient():
     assert np.isfinite(float(c))
     poses = jax.tree_util.tree_leaves((st.leader, st.follower, st.v_prev, st.w_prev))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in poses)
-    g = jax.grad(lambda l: _cost(l)[0])(lam)
+    g = jax.jit(jax.grad(lambda l: _cost(l)[0]))(lam)
     assert np.all(np.isfinite(np.asarray(g)))
 
 

@@ -26,6 +26,11 @@ def _setup():
     jax.config.update("jax_enable_x64", True)      # the CLI switches x64, never the library
 
 
+def _surrogate(prob) -> str:
+    c = prob.continuation
+    return c.describe() if c is not None else f"smooth_sig {prob.smooth_sig}"
+
+
 def plot_comparison(traces, path, title=""):
     """failures found and worst exact margin against rollouts (one line per method)."""
     import matplotlib
@@ -61,14 +66,14 @@ def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
     from ftibvs_jax.study import atomic_json, atomic_write, claim_folder
 
     from .failures import save_failure
-    from .search import cause_name, gradient_search, measure_ratio, random_search
+    from .search import cause_name, distinct_failures, gradient_search, measure_ratio, random_search
     from .space import feasibility, from_box, sample_valid
     out = Path(out_dir)
     claim_folder(out, "falsify", None, {"name": prob.name})
     figures = prob.figures if figures is None else figures
     baseline = prob.baseline if baseline is None else baseline
     log(f"{prob.name}: {prob.layout.dim} searched parameters, {prob.starts} starts x {prob.steps} steps, "
-        f"periods {list(prob.periods)}, smooth_sig {prob.smooth_sig}, {prob.grad_mode} gradients")
+        f"periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {prob.grad_mode} gradients")
     t0 = time.perf_counter()
     rng = np.random.default_rng(prob.seed + 2)
     z = from_box(sample_valid(prob, prob.starts // len(prob.periods), rng), prob.low, prob.high)
@@ -120,6 +125,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
     def per_method(tr, wall):
         rs = [r for r in rows if r["source"] == tr.method]
         return {"rollouts": tr.rollouts[-1] if tr.rollouts else 0, "failures": len(tr.found),
+                "distinct_failures": distinct_failures(tr, prob.low, prob.high),
                 "first_failure_after_rollouts": tr.found[0].rollouts if tr.found else None,
                 "worst_margin": tr.worst[-1] if tr.worst else None,
                 "by_cause": dict(Counter(r["cause"] for r in rs)),
@@ -129,7 +135,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None) -> dict:
     summ = {"name": prob.name, "description": prob.description, "parameters": list(prob.layout.names),
             "low": list(prob.layout.low), "high": list(prob.layout.high), "periods": list(prob.periods),
             "duration": prob.cfg.duration, "dt": prob.cfg.dt, "starts": prob.starts, "steps": prob.steps,
-            "lr": prob.lr, "smooth_sig": prob.smooth_sig, "grad_mode": prob.grad_mode,
+            "lr": prob.lr, "smooth_sig": prob.smooth_sig, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
             "cost_ratio": ratio, "timing": timing, "feasible_fraction": feasibility(prob),
             "gradient": per_method(grad_tr, t_grad),
             "random": per_method(traces[1], t_rand) if len(traces) > 1 else None,

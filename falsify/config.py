@@ -22,7 +22,7 @@ SEARCH_LEAVES = ("robots.follower0", "robots.leader0", "robots.h", "robots.h_hat
                  "obstacles.centers", "obstacles.radii")
 
 TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions", "search",
-            "baseline", "output"}
+            "baseline", "output", "surrogate", "continuation"}
 SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "smooth_sig": 0.01, "periods": None,
                "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
                "restart": True}
@@ -80,6 +80,7 @@ class FalsifyProblem:
     ratio: float              # 0 = measure
     figures: bool
     max_saved: int
+    continuation: Any = None  # tuning.continuation.Continuation of [surrogate] / [continuation], or None
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
@@ -88,7 +89,10 @@ class FalsifyProblem:
         if record:
             return c.replace(smooth_sig=0.0, record_every=1, checkpoint=False)
         if smooth:
-            return c.replace(smooth_sig=self.smooth_sig, record_every=0, checkpoint=True)
+            c = c.replace(smooth_sig=0.0, record_every=0, checkpoint=True)
+            if self.continuation is not None:      # the stage-0 surrogate (search.search_config per stage)
+                return self.continuation.config(c, 0)
+            return c.replace(smooth_sig=self.smooth_sig)
         return c.replace(smooth_sig=0.0, record_every=0, checkpoint=False)
 
     @property
@@ -209,6 +213,13 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     if not isinstance(s["restart"], bool) or not isinstance(bl["enabled"], bool) or not isinstance(out["figures"], bool):
         raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
     sep = a["separation"]
+    cont = None
+    if "surrogate" in d or "continuation" in d:    # tuning.continuation: replaces search.smooth_sig
+        from tuning.continuation import make_continuation
+        if "smooth_sig" in (d.get("search") or {}):
+            raise ValueError("search.smooth_sig and [surrogate] both set the search's surrogate: "
+                             "give smooth_sig in [surrogate] only")
+        cont = make_continuation(d.get("surrogate"), d.get("continuation"), cfg)
     prob = FalsifyProblem(
         name=str(d.get("name", meta.get("name", "falsify"))), description=str(d.get("description", "")),
         base=base, cfg=cfg.replace(record_every=0, checkpoint=False, smooth_sig=0.0, progress=False,
@@ -224,7 +235,8 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         separation=None if sep is None else _number("assumptions.separation", sep),
         path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True),
         baseline=bl["enabled"], ratio=_number("baseline.ratio", bl["ratio"], 0.0),
-        figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, integer=True))
+        figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, integer=True),
+        continuation=cont)
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "
                          f"forward and a backward pass), got {prob.ratio}")

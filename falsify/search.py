@@ -21,8 +21,11 @@ smooth penalties; occlusion as the obstacles) and soft-minned across with temper
       = 3 px = 0.6 scales, the same for every scenario), so its gradient barely moves the
       starts toward short dips; hence "hard" is the default.
 A frozen (failed) rollout keeps a finite J and finite gradients (DESIGN 4, 7).
-The search rollouts use the smoothing ``smooth_sig`` > 0 (DESIGN 7); every iterate is then
-re-simulated with the exact law (smooth_sig = 0) and only exact failures count. A start
+The search rollouts use the smoothing ``smooth_sig`` > 0 (DESIGN 7), or the surrogate of a
+``[surrogate]`` table annealed over the steps by ``[continuation]`` (tuning.continuation:
+step k runs stage ``stage_of(k, steps)``); every iterate is then re-simulated with the
+exact law (the base scenario's SimConfig, smooth_sig = 0) and only exact failures and exact
+margins count. A start
 whose exact rollout failed is recorded and restarted from a fresh valid sample.
 
 Assumptions (``check``): every iterate satisfies Assumption 3 at t = 0 (the core/sweeps
@@ -59,6 +62,8 @@ from ftibvs_jax.study import cost_ratio
 
 from .config import FalsifyProblem, Layout
 from .space import check, from_box, sample_valid, scenario_of, to_box
+
+DISTINCT_RADIUS = 0.02   # box units (max norm): failures closer than this are one failure
 
 # --------------------------------------------------------------------------------------
 # objective and compiled programs
@@ -131,11 +136,31 @@ class Trace:
         self.worst.append(min(prev_w, worst))
 
 
+def search_config(prob: FalsifyProblem, period: float, step: int = 0) -> fj.SimConfig:
+    """The SimConfig of the search rollouts at ``step``: the surrogate of the continuation's
+    stage of that step (``[surrogate]``), else the legacy ``search.smooth_sig`` smoothing."""
+    cfg = prob.config_for(period, smooth=True)
+    c = prob.continuation
+    if c is not None and c.enabled:
+        return c.config(prob.config_for(period).replace(checkpoint=True), c.stage_of(step, prob.steps))
+    return cfg
+
+
+def surrogate_is_exact(prob: FalsifyProblem) -> bool:
+    """True when the search rollouts are the exact law's (no confirmation run needed)."""
+    c = prob.continuation
+    if c is not None:
+        return not c.enabled
+    return prob.smooth_sig == 0
+
+
 def measure_ratio(prob: FalsifyProblem, z: np.ndarray, ctrl=None) -> tuple[float, dict]:
-    """max(2, wall(grad step) / wall(forward)) for a batch of starts (``ftibvs_jax.study.cost_ratio``)."""
+    """max(2, wall(grad step) / wall(forward)) for a batch of starts (``ftibvs_jax.study.cost_ratio``):
+    the search's (surrogate) gradient against one exact-law forward rollout."""
     ctrl = ctrl or fj.FTIBVSC()
-    cfg = prob.config_for(prob.periods[0], smooth=True)
-    grad, fwd = _programs(cfg, prob.layout, prob.temperature, prob.grad_mode, prob.objective)
+    grad, _ = _programs(search_config(prob, prob.periods[0], 0), prob.layout, prob.temperature, prob.grad_mode,
+                        prob.objective)
+    _, fwd = _programs(prob.config_for(prob.periods[0]), prob.layout, prob.temperature, prob.grad_mode, prob.objective)
     b, zj = _base_jax(prob), jnp.asarray(z)
     t = cost_ratio(lambda: grad(zj, b, ctrl), lambda: fwd(zj, b, ctrl))
     return t["ratio"], t
@@ -168,7 +193,7 @@ def gradient_search(prob: FalsifyProblem, ratio: float, ctrl=None, log=print) ->
     opt = optax.adam(prob.lr)
     ostate = opt.init(jnp.asarray(Z))
     tr = Trace("gradient")
-    exact_needed = prob.smooth_sig > 0
+    exact_needed = not surrogate_is_exact(prob)
     b = _base_jax(prob)
     for k in range(prob.steps):
         G = np.zeros_like(Z)
@@ -177,7 +202,7 @@ def gradient_search(prob: FalsifyProblem, ratio: float, ctrl=None, log=print) ->
         cost = 0.0
         for p_i, period in enumerate(prob.periods):
             rows = np.flatnonzero(period_of == p_i)
-            grad, _ = _programs(prob.config_for(period, smooth=True), prob.layout, prob.temperature, prob.grad_mode, prob.objective)
+            grad, _ = _programs(search_config(prob, period, k), prob.layout, prob.temperature, prob.grad_mode, prob.objective)
             g, (J, st, tev, run) = jax.device_get(grad(jnp.asarray(Z[rows]), b, ctrl))
             G[rows], Js[rows] = np.asarray(g), np.asarray(J)
             cost += ratio * rows.size
@@ -271,6 +296,30 @@ def random_search(prob: FalsifyProblem, budget: float, ctrl=None, log=print) -> 
     log(f"  random: {done} rollouts, failures {tr.failures[-1] if tr.failures else 0}, "
         f"worst exact margin {tr.worst[-1] if tr.worst else float('nan'):.3f}")
     return tr
+
+
+def distinct(X: np.ndarray, low, high, radius: float = DISTINCT_RADIUS) -> np.ndarray:
+    """Indices of the distinct points of X [N, D] (in order): greedily, a point counts when
+    it is farther than ``radius`` (max norm, in box units: (x - low) / (high - low)) from
+    every point counted before it. Two failures closer than that are one failure."""
+    X = np.asarray(X, np.float64).reshape(len(X), -1)
+    if not len(X):
+        return np.zeros(0, int)
+    U = (X - np.asarray(low)) / (np.asarray(high) - np.asarray(low))
+    keep = []
+    for i in range(len(U)):
+        if not keep or np.min(np.max(np.abs(U[keep] - U[i]), axis=1)) > radius:
+            keep.append(i)
+    return np.asarray(keep, int)
+
+
+def distinct_failures(tr: "Trace", low, high, radius: float = DISTINCT_RADIUS) -> int:
+    """Number of distinct confirmed failures of a trace (``distinct``, per control period)."""
+    n = 0
+    for p in sorted({f.period for f in tr.found}):
+        X = np.array([f.x for f in tr.found if f.period == p])
+        n += len(distinct(X, low, high, radius))
+    return n
 
 
 def cause_name(status: int) -> str:

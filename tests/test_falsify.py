@@ -24,6 +24,7 @@ def easy(**over):
     d = {"name": "easy", "base": "case2", "seed": 0, "sim": {"duration": 2.0},
          "bounds": {"leader.omega[0]": [0.0, 1.2]},
          "search": {"starts": 4, "steps": 2, "lr": 0.5, "grad_mode": "forward"},
+         "surrogate": {"smooth_sig": 0.01},
          "baseline": {"ratio": 2.0}, "output": {"figures": True, "max_saved": 1}}
     for k, v in over.items():
         d[k] = v
@@ -88,10 +89,11 @@ def test_checks_and_parameterisation():
 # ---------------------------------------------------------------- the search
 # One test over the one search of the module (``result``): under pytest-xdist, tests that
 # share a module fixture but land on different workers would each run the ~60 s search.
-def test_search_saves_replayable_failures_and_counts_rollouts(result):
+def test_search_saves_replayable_failures_and_counts_rollouts(result, monkeypatch):
     _search_finds_confirmed_failure(result)
     _saved_failures_replay(result)
     _random_baseline_counts_rollouts(result)
+    _surrogate_only_failures_are_not_counted(result, monkeypatch)
 
 
 def _search_finds_confirmed_failure(result):
@@ -141,6 +143,34 @@ def _random_baseline_counts_rollouts(result):
         w = [float(r["worst_margin"]) for r in h]
         assert np.all(np.diff(w) <= 0)           # running minimum
 
+
+
+def _surrogate_only_failures_are_not_counted(result, monkeypatch):
+    """The same search with a surrogate that reports every start as failed (and J = -1):
+    the failures, causes and margins are the exact law's, the same as the module's run
+    (the surrogate's gradients are unchanged, so the iterates are too)."""
+    import jax.numpy as jnp
+    from falsify import search
+    prob, summ, out = result
+    real, calls = search._programs, []
+
+    def lying(cfg, *a):
+        grad, fwd = real(cfg, *a)
+        if cfg.smooth_sig == 0:                       # the exact law: unchanged
+            return grad, fwd
+
+        def g(*args):
+            calls.append(1)
+            gr, (J, st, tev, run) = grad(*args)
+            return gr, (J * 0 - 1.0, jnp.ones_like(st), tev, run)
+        return g, fwd
+    monkeypatch.setattr(search, "_programs", lying)
+    tr = search.gradient_search(prob, summ["cost_ratio"], log=lambda *a: None)
+    assert calls and len(tr.found) == summ["gradient"]["failures"] < prob.steps * prob.starts
+    assert {fj.STATUS_NAMES[f.status] for f in tr.found} == set(summ["gradient"]["by_cause"])
+    assert tr.worst[-1] == summ["gradient"]["worst_margin"]
+    hist = [float(r["worst_margin"]) for r in csv.DictReader(open(out / "history.csv")) if r["method"] == "gradient"]
+    np.testing.assert_allclose(tr.worst, hist, atol=1e-6)
 
 
 def test_reset_rows_resets_the_moments_of_restarted_starts_only():

@@ -15,7 +15,7 @@ from .objective import GRAD_MODES, make_weights
 from .params import make_spec
 
 TOP_KEYS = {"name", "description", "params", "objective", "train", "heldout", "paper",
-            "optimizer", "cmaes"}
+            "optimizer", "cmaes", "surrogate", "continuation"}
 PARAM_KEYS = {"tune", "transform", "bounds"}
 OPT_KEYS = {"name", "lr", "schedule", "clip", "iters", "grad_mode", "checkpoint_every",
             "warmup", "decay", "weight_decay", "momentum", "progress"}
@@ -47,6 +47,11 @@ class TuneConfig:
              "weight_decay": 1e-4, "momentum": 0.9, "progress": True}
         d.update(self.section("optimizer"))
         return d
+
+    def continuation(self, exact=None):
+        """The surrogate schedule of [surrogate] / [continuation] (tuning.continuation)."""
+        from .continuation import make_continuation
+        return make_continuation(self.raw.get("surrogate"), self.raw.get("continuation"), exact)
 
     def cmaes(self) -> dict:
         d = {"enabled": True, "sigma0": 0.3, "popsize": 0, "budget_factor": 5.0, "seed": 0,
@@ -108,6 +113,7 @@ def _check(raw: dict, source) -> TuneConfig:
         raise ValueError("cmaes.sigma0 and cmaes.budget_factor must be > 0")
     if "paper" in raw:
         check_keys("[paper]", raw["paper"], PAPER_KEYS)
+    cfg.continuation()                     # [surrogate] / [continuation] (tuning.continuation)
     obj = dict(raw["objective"])
     normalise = obj.pop("normalise", True)
     make_weights(obj, normalise)

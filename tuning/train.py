@@ -113,10 +113,12 @@ def load_checkpoint(path: Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
-def _log_header(names):
+def _log_header(names, cont=None):
+    extra = [] if cont is None or not cont.enabled else \
+        ["loss_surrogate", "stage"] + [f"s:{k}" for k, _, _ in cont.anneal]
     return ["iter", "loss", "grad_norm", "grad_finite", "n_fail", "fail_rate", "n_nonfinite_metrics", "lr",
             "rollouts", "wall_s"] + \
-        [f"p:{n}" for n in names]
+        [f"p:{n}" for n in names] + extra
 
 
 def _truncate_log(path: Path, upto: int, header):
@@ -153,6 +155,13 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     rollouts, wall time, gain values) and returns a dict with the best z, its gains, the
     history and the rollout accounting. ``max_iters`` overrides optimizer.iters;
     ``stop_after`` stops (as if killed) after that many iterations of this call.
+
+    With a surrogate (``[surrogate]`` / ``[continuation]``, tuning.continuation) the
+    gradient step runs the surrogate of the iteration's stage and every iterate is
+    re-simulated with the exact law on the training batch (B more counted rollouts per
+    iteration): the logged ``loss``, ``n_fail`` and the best iterate are the exact law's
+    (``loss_surrogate`` is the surrogate's). The schedule runs over the run's own number
+    of iterations, kept in the checkpoint, so a resumed run continues on it.
     """
     config = load_config(config)
     out = Path(out)
@@ -163,13 +172,18 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     show = o["progress"] if progress is None else progress
     prob = problem or build_problem(config)
     obj, spec = prob.obj, prob.obj.spec
-    step, tx = _step_fn(obj, _opt_key(o))
+    cont = config.continuation(obj.cfg)
+    okey = _opt_key(o)
+    stage_obj = lambda s: dataclasses.replace(obj, cfg=cont.config(obj.cfg, s)) if cont.enabled else obj
+    step, tx = _step_fn(stage_obj(0), okey)
+    exact_f = loss_fn(obj)
+    n_sched = o["iters"]
     _, sched = make_optimizer(o)
     dtype = jnp.dtype(obj.cfg.dtype)
     args = prob.args("train")
     theta = jnp.asarray(prob.theta0, dtype)
     opt_state = tx.init(theta)
-    header = _log_header(spec.names)
+    header = _log_header(spec.names, cont)
     start, rollouts, best_loss, best_theta = 0, 0.0, math.inf, np.asarray(prob.theta0)
     wall0 = 0.0
     if resume:
@@ -185,11 +199,12 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
         cost = {"ratio": float(ck["ratio"]), "measured_ratio": float(ck["measured_ratio"]),
                 "forward_s": float(ck["forward_s"]), "grad_s": float(ck["grad_s"])}
         wall0 = float(ck["wall_s"])
+        n_sched = int(ck["cont_iters"]) if "cont_iters" in ck else n_sched
     else:
         cost = grad_cost_ratio(prob, step, theta, opt_state)
     _truncate_log(out / LOG_FILE, start, header)
     B = prob.train.n
-    per_iter = cost["ratio"] * B
+    per_iter = cost["ratio"] * B + (B if cont.enabled else 0)   # + the exact re-simulation
     bar = Progress(o["iters"], "ftibvs-tune grad", "iterations", done=start, enabled=show)
     t_start = time.perf_counter()
     it = start
@@ -197,16 +212,25 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
         w = csv.writer(fh)
         done_here = 0
         for it in range(start, o["iters"]):
+            stage = cont.stage_of(it, n_sched)
+            if cont.enabled:
+                step, _ = _step_fn(stage_obj(stage), okey)     # one compile per stage
             new_theta, opt_state, loss, gnorm, finite, nfail = step(theta, opt_state, *args)
             nfail, n_nonfinite = int(nfail[0]), int(nfail[1])
             loss, gnorm = float(loss), float(gnorm)
+            extra = []
+            if cont.enabled:                                    # the exact law decides what counts
+                le, info_e = exact_f(theta, *args)
+                extra = [f"{loss:.10g}", stage] + [f"{cont.values(stage)[k]:.6g}" for k, _, _ in cont.anneal]
+                loss, nfail = float(le), int(info_e["n_fail"])
+                n_nonfinite = int(np.sum(np.asarray(info_e["nonfinite"])))
             rollouts += per_iter
             if loss < best_loss:
                 best_loss, best_theta = loss, np.asarray(theta)
             vals = spec.values(theta)
             wall = wall0 + time.perf_counter() - t_start
             w.writerow([it, f"{loss:.10g}", f"{gnorm:.6g}", int(bool(finite)), nfail, f"{nfail / B:.6g}", n_nonfinite,
-                        f"{float(sched(it)):.6g}", f"{rollouts:.1f}", f"{wall:.3f}"] + [f"{vals[n]:.10g}" for n in spec.names])
+                        f"{float(sched(it)):.6g}", f"{rollouts:.1f}", f"{wall:.3f}"] + [f"{vals[n]:.10g}" for n in spec.names] + extra)
             fh.flush()
             theta = new_theta
             bar.update(1, f"loss {loss:.5g} best {best_loss:.5g} |g| {gnorm:.3g} fail {nfail}/{B}")
@@ -216,7 +240,7 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
                 leaves = jax.tree_util.tree_leaves(opt_state)
                 save_checkpoint(out / CKPT_FILE, iteration=it + 1, theta=np.asarray(theta), rollouts=rollouts,
                                 best_loss=best_loss, best_theta=best_theta, scales=prob.scales,
-                                wall_s=wall, **{k: cost[k] for k in ("ratio", "measured_ratio", "forward_s", "grad_s")},
+                                wall_s=wall, cont_iters=n_sched, **{k: cost[k] for k in ("ratio", "measured_ratio", "forward_s", "grad_s")},
                                 **{f"opt_{j}": np.asarray(x) for j, x in enumerate(leaves)})
             if stop_after and done_here >= stop_after:
                 break
@@ -230,10 +254,10 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     res = {"finished": finished, "best_theta": np.asarray(best_theta), "best_loss": best_loss,
            "best_gains": spec.values(best_theta), "initial_gains": spec.values(prob.theta0),
            "rollouts": rollouts + (B if finished else 0), "rollouts_per_iter": per_iter, "cost": cost,
-           "history": hist, "problem": prob}
+           "history": hist, "problem": prob, "surrogate": cont.describe()}
     if finished:
         atomic_write(out / "tuned.json", json.dumps({
             "name": config.name, "best_loss": best_loss, "initial_loss": float(hist["loss"][0]) if len(hist["loss"]) else None,
             "gains": res["best_gains"], "initial_gains": res["initial_gains"], "theta": np.asarray(best_theta).tolist(),
-            "rollouts": res["rollouts"], "grad_cost": cost, "scales": np.asarray(prob.scales).tolist()}, indent=1))
+            "rollouts": res["rollouts"], "grad_cost": cost, "surrogate": cont.describe(), "scales": np.asarray(prob.scales).tolist()}, indent=1))
     return res

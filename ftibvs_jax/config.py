@@ -98,6 +98,10 @@ class SimConfig:
         (memory ~ T / record_every + record_every instead of ~ T).
       smooth_sig: eps of the optional smoothing of sig(x)^a (finite, >= 0; 0 = exact
         law, DESIGN 7).
+      select_tau: tau (m) of the surrogate's soft obstacle selection (finite, >= 0;
+        0 = the paper's hard argmin; > 0 needs selection = "window"; DESIGN 8).
+        ``smooth_sig > 0`` or ``select_tau > 0`` is the differentiable surrogate
+        (``is_surrogate``); ``exact_law()`` is the same config with both 0.
       noise: apply the scenario's sensor-noise standard deviations (needs a key).
       delay: control delay in whole control periods (0 <= . < K).
       progress: print progress (instants done, rate) to stderr about once a second
@@ -117,6 +121,7 @@ class SimConfig:
     record_every: int = 1
     checkpoint: bool = False
     smooth_sig: float = 0.0
+    select_tau: float = 0.0
     noise: bool = False
     delay: int = 0
     progress: bool = False
@@ -128,6 +133,7 @@ class SimConfig:
         for name in ("duration", "dt", "control_period"):
             _set(self, name, real(f"sim.{name}", getattr(self, name), lo=0.0, lo_open=True, unit="s"))
         _set(self, "smooth_sig", real("sim.smooth_sig", self.smooth_sig, lo=0.0))
+        _set(self, "select_tau", real("sim.select_tau", self.select_tau, lo=0.0, unit="m"))
         for name in ("checkpoint", "noise", "progress"):
             _set(self, name, boolean(f"sim.{name}", getattr(self, name)))
         _set(self, "record_every", integer("sim.record_every", self.record_every, lo=0,
@@ -137,6 +143,10 @@ class SimConfig:
             v = getattr(self, name)
             if not isinstance(v, str) or v not in allowed:
                 raise ValueError(f"sim.{name} must be one of {allowed}, got {_short(v)}")
+        if self.select_tau > 0 and self.selection != "window":
+            raise ValueError(f"sim.select_tau = {self.select_tau!r} m (soft selection) needs "
+                             f'sim.selection = "window" (the "strict" rule switches f_j on with a jump); '
+                             f"got selection = {self.selection!r}; or set select_tau = 0")
         lo, hi = CONTROL_PERIOD_RANGE
         if not lo <= self.control_period <= hi:
             raise ValueError(f"sim.control_period must lie in [{lo:g}, {hi:g}] s (1 Hz to 10 kHz), "
@@ -170,6 +180,15 @@ class SimConfig:
                 f"the rollout would take {steps:.4g} RK4 steps ({self.padded_instants} control instants "
                 f"x {self.substeps} substeps of sim.dt), more than the int32 step counter allows "
                 f"({MAX_STEPS}); shorten sim.duration or raise sim.dt (a divisor of control_period)")
+
+    @property
+    def is_surrogate(self) -> bool:
+        """True if the differentiable surrogate is on (smooth_sig > 0 or select_tau > 0)."""
+        return self.smooth_sig > 0 or self.select_tau > 0
+
+    def exact_law(self) -> "SimConfig":
+        """This config with the surrogate off (smooth_sig = select_tau = 0): the paper's law."""
+        return dataclasses.replace(self, smooth_sig=0.0, select_tau=0.0)
 
     @property
     def padded_instants(self) -> int:

@@ -113,7 +113,7 @@ class FTIBVSC:
         if obs.lidar is None or self.no_obstacles:
             act = no_obstacle(st.h_hat.dtype)
         else:
-            act = activate(obs.lidar, sc.robots.r_f, bd, gn.kappa_p, cfg.selection)
+            act = activate(obs.lidar, sc.robots.r_f, bd, gn.kappa_p, cfg.selection, cfg.select_tau)
         mu_ = mu(beta, act, gn, bd)
         bdot = tuple(map(materialize, project_rate(beta, mu_, bd)))   # (17); read by xi and (17)
 

@@ -66,6 +66,7 @@ METRICS = (
     Metric("peak_v", "m/s", "max |v_f|", "max"),
     Metric("peak_omega", "rad/s", "max |omega_f|", "max"),
     Metric("ok_time", "s", "time simulated before the first event (n_ok T_c)"),
+    Metric("barrier", "1", "soft log-barrier of the normalised minimum margins (metrics.barrier)"),
 )
 UNITS = {m.name: m.unit for m in METRICS}
 REDUCTION = {m.name: m.reduce for m in METRICS}
@@ -109,7 +110,8 @@ def named(run, control_period) -> dict:
     out.update(rms_error_m=rms[..., 0], rms_error_n=rms[..., 1],
                final_error_m=fe[..., 0], final_error_n=fe[..., 1],
                settle_m=settle[..., 0], settle_n=settle[..., 1],
-               peak_v=peaks[..., 0], peak_omega=peaks[..., 1], ok_time=f(n_ok * control_period))
+               peak_v=peaks[..., 0], peak_omega=peaks[..., 1], ok_time=f(n_ok * control_period),
+               barrier=f(barrier(run)))
     return out
 
 
@@ -167,3 +169,23 @@ def worst_margin(run, status):
     failed scenario, status != 0)."""
     m = np.min(np.asarray(normalised_margins(jax.tree_util.tree_map(np.asarray, run))), axis=-1)
     return np.where(np.asarray(status) != 0, 0.0, m)
+
+
+BARRIER_X0 = 0.1     # offset of the soft barrier: phi(0) = -log(1 - e^-0.1) = 2.35, |phi'| <= 9.5
+
+
+def barrier(run, x0: float = BARRIER_X0):
+    """[...] soft log-barrier of a rollout's margins (DESIGN 8): sum_k phi(x_k),
+    phi(x) = -log(1 - exp(-(x + x0))), over the five normalised minimum margins x_k
+    (``normalised_margins``; x = 0 for every margin of a scenario with no ok instant).
+
+    phi is smooth, decreasing and convex on x >= 0: ~ -log(x + x0) near 0, ~ exp(-x) far
+    away (exp(-50) for an absent margin). It grows as a margin's minimum over time nears
+    0, before the event, and is largest (sum 5 phi(0) = 11.8) at it; a scenario failing
+    at a margin event keeps the minimum of its last ok instant, within one control
+    period of 0, so failing and just missing cost about the same (no jump at the event).
+    Events that are not margins (behind, nonfinite, control_range) are not in it."""
+    xp = _xp(run.mins)
+    x = xp.where((xp.asarray(run.n_ok) > 0)[..., None], xp.maximum(normalised_margins(run), 0.0), 0.0)
+    return -xp.sum(xp.log(-xp.expm1(-(x + x0))), axis=-1)
+

@@ -1,6 +1,7 @@
 """Obstacle geometry of Sec. II-B, the left/right selection and activations (23)-(28)."""
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from ._math import materialize, safe_div, smooth_step
@@ -17,7 +18,9 @@ class Lidar:
     r_jf: clearance of the follower's centre from the obstacle's edge (m);
     left: 1.0 where the obstacle is on the left of Line 0 (facing the leader), else 0.0;
     lateral: C(c_j) - C(P_f), lateral offset along the leader's left normal (m);
-    radius: r_Oj (m).
+    radius: r_Oj (m);
+    offset: signed distance of the centre c_j from Line 0 (m), > 0 on the left (``left``
+      is offset > 0); read only by the soft selection (XLA removes it otherwise).
     """
     lam: Array
     d: Array
@@ -25,6 +28,7 @@ class Lidar:
     left: Array
     lateral: Array
     radius: Array
+    offset: Array
 
 
 @pytree_dataclass
@@ -53,7 +57,7 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
     L2 = ux * ux + uy * uy
     inv_L = safe_div(1.0, jnp.sqrt(L2))
     inv_L2 = safe_div(1.0, L2)
-    cols = {k: [] for k in ("lam", "d", "r_jf", "left", "lateral")}
+    cols = {k: [] for k in ("lam", "d", "r_jf", "left", "lateral", "offset")}
     # One obstacle at a time on scalars, stacked once at the end: every value is then
     # read at one index only (see the XLA:CPU rule in sim.py), and a consumer's
     # ``li.d[j]`` folds to the j-th scalar (slice of a concatenate).
@@ -73,21 +77,36 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
         cols["r_jf"].append(jnp.sqrt(fx * fx + fy * fy) - rad)
         # cross(P_l - P_f, c - P_f) > 0  <=>  left of Line 0 looking from R_f to R_l.
         # (astype, not where(.., 1.0, 0.0): Python floats would be float64 under x64)
-        cols["left"].append(((-ux) * fy - (-uy) * fx > 0).astype(lam.dtype))
+        cross = (-ux) * fy - (-uy) * fx
+        cols["left"].append((cross > 0).astype(lam.dtype))
+        cols["offset"].append(cross * inv_L)
         # C(P) = -sin(th_l) P_x + cos(th_l) P_y, differences only (rotation invariant).
         cols["lateral"].append(-sl * fx + cl * fy)
     st = {k: jnp.stack(v) for k, v in cols.items()}
     return Lidar(radius=obs.radii, **st)
 
 
-def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window") -> Activation:
+_KEYS = ("lam", "d", "r_jf", "lateral", "radius")     # the readings a selection picks
+
+
+def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
+             tau: float = 0.0) -> Activation:
     """Select O1 (left) and O2 (right) and evaluate (23)-(26) and the T_j terms.
 
     Rule "window": candidates on each side have a non-zero ramp,
     -delta_s1 < lam < 1 + delta_s2; "strict": 0 < lam < 1. The candidate with the
     least d_j is selected; with none, f_j = 0 and T_j = 0 (never 0 * inf).
+
+    ``tau`` (m, static): 0 is the paper's hard argmin above. ``tau > 0`` is the
+    differentiable surrogate's soft selection (``soft_select``, DESIGN 8; window rule
+    only): the selected readings and f_j are softmin-weighted averages over the side's
+    candidates, tending to the hard choice as tau -> 0.
     """
     N = li.d.shape[-1]
+    if tau > 0.0:
+        f1, b1, idx1 = soft_select(li, True, bd.delta11, bd.delta12, tau)
+        f2, b2, idx2 = soft_select(li, False, bd.delta21, bd.delta22, tau)
+        return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p)
 
     def side(is_side, d1, d2):
         if selection == "window":
@@ -100,7 +119,7 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window") -
         # axis each cost a separate kernel on CPU; this chain fuses with its neighbours.
         best = {"d": jnp.asarray(jnp.inf, li.d.dtype)}
         idx, any_ = jnp.asarray(-1, jnp.int32), jnp.asarray(False)
-        keys = ("lam", "d", "r_jf", "lateral", "radius")
+        keys = _KEYS
         for k in keys[:1] + keys[2:]:
             best[k] = jnp.zeros((), li.d.dtype)
         for j in range(N):
@@ -115,6 +134,11 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window") -
 
     f1, b1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
     f2, b2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
+    return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p)
+
+
+def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p):
+    """(23)-(26) and T_j from each side's ramp f_j and selected readings b_j (dicts of _KEYS)."""
     # (23) r_j = r_jf - r_f; rho_1 = (C(P_f)+r_f) - (C(c1)-r_O1); rho_2 = (C(c2)+r_O2) - (C(P_f)-r_f).
     rho1 = r_f + b1["radius"] - b1["lateral"]
     rho2 = b2["lateral"] + b2["radius"] + r_f
@@ -124,6 +148,66 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window") -
     m = materialize
     return Activation(f1=m(f1), f2=m(f2), f12=m(f12), T1=m(T1), T2=m(T2), rho1=rho1, rho2=rho2,
                       idx1=idx1, idx2=idx2)
+
+
+# Length (m) that sets how fast the window's edges sharpen with tau (soft_select).
+RAMP_LENGTH = 1.0
+
+
+def soft_select(li: Lidar, left: bool, d1, d2, tau: float):
+    """Soft selection of one side's obstacle (the surrogate, DESIGN 8): (f, readings, idx).
+
+    The hard rule picks, among the side's candidates, the one with the least d_j. Its
+    soft version gives obstacle j the weight
+
+        P_j = i_j prod_{k != j} (1 - i_k sigmoid((d_j - d_k) / tau)),
+
+    the probability that j comes first in a soft ordering by d_j when each obstacle is a
+    candidate with probability i_j = s_j u_j: s_j = sigmoid(+-offset_j / tau) is its
+    membership of this side (+ left, - right; offset_j its signed distance from Line 0,
+    m), u_j = sigmoid((lam_j + delta_s1) / (delta_s1 c)) sigmoid((1 + delta_s2 - lam_j) /
+    (delta_s2 c)), c = tau / RAMP_LENGTH, its membership of the window. An obstacle that
+    is not a candidate (i_k ~ 0) leaves the others' weights alone, whatever its d_k. The
+    side's ramp is f = sum_j P_j a_j, a_j = f(lam_j, -delta_s1, delta_s1) - f(lam_j, 1,
+    delta_s2) the window ramp (27) of obstacle j, and each reading of _KEYS (lam, d_j,
+    r_jf, C(c_j), r_Oj; so r_j and rho_j of (23) too) is its P-weighted average
+    (normalised by sum P). As tau -> 0, i_j -> [on this side and in the window], the
+    sigmoid -> [d_k < d_j] and P is one-hot on the least d_j: the hard rule. Everything
+    is smooth in the readings; idx (for the record) is the largest weight's index, -1
+    where sum P < 1/2 (no candidate, roughly).
+    """
+    N = li.d.shape[-1]
+    c = tau / RAMP_LENGTH
+    ramp, inc = [], []
+    for j in range(N):
+        lam = li.lam[j]
+        a = smooth_step(lam, -d1, d1) - smooth_step(lam, 1.0, d2)
+        x = li.offset[j] / tau
+        side = jax.nn.sigmoid(x if left else -x)
+        # the window -d1 < lam < 1 + d2, its edges smoothed over d_s tau / RAMP_LENGTH
+        u = jax.nn.sigmoid((lam + d1) / (d1 * c)) * jax.nn.sigmoid((1.0 + d2 - lam) / (d2 * c))
+        ramp.append(a)
+        inc.append(materialize(side * u))                  # read by every P_k
+    P = []
+    for j in range(N):
+        pj = inc[j]
+        for k in range(N):
+            if k != j:
+                pj = pj * (1.0 - inc[k] * jax.nn.sigmoid((li.d[j] - li.d[k]) / tau))
+        P.append(materialize(pj))
+    top = jnp.zeros((), li.d.dtype)
+    idx = jnp.asarray(-1, jnp.int32)
+    for j in range(N):
+        better = P[j] > top
+        top = jnp.where(better, P[j], top)
+        idx = jnp.where(better, j, idx)
+    tot = sum(P)
+    idx = jnp.where(tot > 0.5, idx, -1)                   # "none" as the hard rule's, roughly
+    inv_s = materialize(safe_div(1.0, tot))
+    w = [P[j] * inv_s for j in range(N)]
+    best = {k: materialize(sum(w[j] * getattr(li, k)[j] for j in range(N))) for k in _KEYS}
+    f = sum(P[j] * ramp[j] for j in range(N))
+    return f, best, idx
 
 
 def _term(f, kappa_p, rho, d, r):

@@ -51,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--out", required=True)
     ap.add_argument("--labels", nargs="*", help="one label per run folder")
+    ap.add_argument("--cma", help="the folder whose CMA-ES run is drawn (default: the first that has one; "
+                    "the same problem: same config apart from [surrogate] / [continuation])")
     a = ap.parse_args(argv)
     import matplotlib
     matplotlib.use("Agg")
@@ -58,11 +60,17 @@ def main(argv=None) -> int:
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     colors = iter(["tab:red", "tab:orange", "tab:purple", "tab:green"])
     cma_drawn = False
+    cma_run = load_run(Path(a.cma)) if a.cma else None
     for i, d in enumerate(a.runs):
         r = load_run(Path(d))
+        if cma_run is not None:
+            r = {**r, "cma": cma_run.get("cma")}
+            held_c = cma_run["res"].get("tables", {}).get("heldout", {})
         lab = a.labels[i] if a.labels and i < len(a.labels) else r["name"]
         g, B = r["grad"], r["B"]
-        held = r["res"].get("tables", {}).get("heldout", {})
+        held = dict(r["res"].get("tables", {}).get("heldout", {}))
+        if cma_run is not None and "cma-es" in held_c:
+            held["cma-es"] = held_c["cma-es"]
         gl, gf = best_so_far(g["loss"], g["n_fail"])
         c = next(colors)
         hg = f", held-out fail {100 * held['gradient']['fail_rate']:.1f} %" if "gradient" in held else ""

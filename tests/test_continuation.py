@@ -30,6 +30,8 @@ def test_geometric_and_linear_schedules():
     off = make_continuation(None, None)
     assert not off.enabled and off.config(base, 0) is base and off == Continuation()
     assert "dt" not in surrogate_fields() and "smooth_sig" in surrogate_fields()
+    tau = make_continuation({"select_tau": {"start": 0.1, "end": 0.01}}, {"stages": 2}, base)
+    assert [tau.config(base, s).select_tau for s in (0, 1)] == pytest.approx([0.1, 0.01])
 
 
 @pytest.mark.parametrize("sur, cont, msg", [

@@ -79,9 +79,10 @@ def _step_fn(obj: Objective, okey: tuple):
     return jax.jit(step), tx
 
 
-def grad_cost_ratio(prob: Problem, step, theta, opt_state, repeat: int = 2) -> dict:
+def grad_cost_ratio(prob: Problem, step, theta, opt_state, repeat: int = 5) -> dict:
     """How many rollouts one training step (forward + backward + update) is counted as:
-    ``ftibvs_jax.study.cost_ratio`` of the step against one forward on the training batch."""
+    ``ftibvs_jax.study.cost_ratio`` of the step against one exact-law forward on the
+    training batch (the best of ``repeat`` timings of each: the machine is shared)."""
     th = jnp.asarray(theta)
     args = prob.args("train")
     f = loss_fn(prob.obj)

@@ -33,14 +33,13 @@ def best_so_far(loss, nfail):
 
 
 def load_run(d: Path) -> dict:
+    """A run folder: the gradient log (if any), the CMA-ES log (if any), results.json and B."""
     from tuning.train import read_log
-    g = read_log(d / "log.csv")
     res = json.loads((d / "results.json").read_text()) if (d / "results.json").exists() else {}
-    B = None
-    if res:
-        B = res["tables"]["train"]["paper"]["n"]
-    B = B or int(round(g["n_fail"][0] / g["fail_rate"][0])) if g["fail_rate"][0] else (B or 1)
-    run = {"name": res.get("name", d.name), "grad": g, "B": B, "res": res}
+    run = {"name": res.get("name", d.name), "res": res,
+           "B": res["tables"]["train"]["paper"]["n"] if res else None}
+    if (d / "log.csv").exists():
+        run["grad"] = read_log(d / "log.csv")
     if (d / "cmaes_log.csv").exists():
         run["cma"] = read_log(d / "cmaes_log.csv")
     return run
@@ -67,7 +66,7 @@ def main(argv=None) -> int:
             r = {**r, "cma": cma_run.get("cma")}
             held_c = cma_run["res"].get("tables", {}).get("heldout", {})
         lab = a.labels[i] if a.labels and i < len(a.labels) else r["name"]
-        g, B = r["grad"], r["B"]
+        g, B = r["grad"], r["B"] or (cma_run or {}).get("B")
         held = dict(r["res"].get("tables", {}).get("heldout", {}))
         if cma_run is not None and "cma-es" in held_c:
             held["cma-es"] = held_c["cma-es"]

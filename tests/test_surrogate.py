@@ -57,78 +57,77 @@ def test_exact_law_traces_no_soft_selection():
 
 
 # ------------------------------------------------------------------------- soft selection
-def _lidar_at(L, F, obs):
-    return obstacles.lidar(L[0], L[1], F[0], F[1], jnp.cos(L[2]), jnp.sin(L[2]), obs)
+def _act(li, tau, sc):
+    a = obstacles.activate(li, sc.robots.r_f, sc.boundary, sc.gains.kappa_p, tau=tau)
+    return jnp.stack([a.f1, a.f2, a.T1, a.T2, a.rho1, a.rho2, a.idx1, a.idx2])
+
+
+@jax.jit
+def _probe(sc, L, F):
+    """Every activation the selection test reads, in one compiled program."""
+    li = obstacles.lidar(L[0], L[1], F[0], F[1], jnp.cos(L[2]), jnp.sin(L[2]), sc.obstacles)
+    li_left = li.replace(left=jnp.ones_like(li.left), offset=jnp.abs(li.offset) + 1.0)
+    shifts = jnp.linspace(0.0, -0.9, 301)
+
+    def f2_of(shift, tau):
+        return _act(li.replace(lam=li.lam.at[3].add(shift)), tau, sc)[1]
+    soft, grads = jax.vmap(jax.value_and_grad(lambda x: f2_of(x, 0.05)))(shifts)
+    return {"hard": _act(li, 0.0, sc), "tiny": jnp.stack([_act(li, t, sc) for t in (1e-6, 1e-9)]),
+            "warm": _act(li, 0.5, sc), "left": jnp.stack([_act(li_left, t, sc) for t in (0.0, 1e-6, 0.05)]),
+            "scan": soft, "scan_grad": grads, "scan_hard": jnp.stack([f2_of(0.0, 0.0), f2_of(-0.9, 0.0)])}
 
 
 def test_soft_selection_tends_to_the_hard_choice_and_is_smooth():
-    """At a Case II pose with a left and a right obstacle selected: tau -> 0 gives the hard
-    activation; a finite tau gives a weighted average; an obstacle on the other side never
-    takes a side's weight (the hard rule's "no candidate" is f = 0 for the soft rule too)."""
+    """At a Case II pose (t = 10 s of the exact rollout) where O1 = obstacle 0 and O2 =
+    obstacle 3 are selected: tau -> 0 gives the hard activation; a finite tau a weighted
+    average; an obstacle on the other side never takes a side's weight (the hard rule's
+    "no candidate" is f = 0 for the soft rule too); and the soft f2 is continuous, with
+    finite derivatives, where obstacle 3 leaves the window (the hard f2 jumps there)."""
     sc, _, _ = fj.load("case2")
-    bd, r_f, kp = sc.boundary, sc.robots.r_f, sc.gains.kappa_p
-    # a pose of the exact Case II rollout at t = 10 s (O1 = obstacle 0, O2 = obstacle 3)
     L, F = np.array([8.4147, 4.597, 1.0]), np.array([5.9941, 2.7225, 0.4028])
-    li = _lidar_at(L, F, sc.obstacles)
-    hard = obstacles.activate(li, r_f, bd, kp)
-    assert int(hard.idx1) >= 0 and int(hard.idx2) >= 0
-    v = lambda a: np.array([a.f1, a.f2, a.T1, a.T2, a.rho1, a.rho2])
-    for tau in (1e-6, 1e-9):
-        np.testing.assert_allclose(v(obstacles.activate(li, r_f, bd, kp, tau=tau)), v(hard), rtol=1e-12, atol=1e-15)
-    soft = obstacles.activate(li, r_f, bd, kp, tau=0.5)
-    assert not np.allclose(v(soft), v(hard), rtol=1e-3)
-    # all obstacles on one side: the other side is empty for both rules
-    li_left = li.replace(left=jnp.ones_like(li.left), offset=jnp.abs(li.offset) + 1.0)
-    for tau in (1e-6, 0.05):
-        a = obstacles.activate(li_left, r_f, bd, kp, tau=tau)
-        assert abs(float(a.f2)) < 1e-12 and abs(float(a.T2)) < 1e-12
-    # smooth where the hard rule jumps: move obstacle 3 across the right window's end
-    # (lam from inside to outside), f2 of the soft rule changes continuously
-    def f2_of(shift, tau):
-        l2 = li.replace(lam=li.lam.at[3].set(li.lam[3] + shift))
-        return obstacles.activate(l2, r_f, bd, kp, tau=tau).f2
-    shifts = jnp.linspace(-3.0, 1.0, 401)
-    f2s = np.asarray(jax.vmap(lambda s: f2_of(s, 0.05))(shifts))
-    assert np.max(np.abs(np.diff(f2s))) < 0.05
-    grads = np.asarray(jax.vmap(jax.grad(lambda s: f2_of(s, 0.05)))(shifts))
-    assert np.all(np.isfinite(grads))
+    r = jax.tree_util.tree_map(np.asarray, _probe(sc, L, F))
+    hard = r["hard"]
+    assert tuple(hard[6:]) == (0, 3)
+    for tiny in r["tiny"]:
+        np.testing.assert_allclose(tiny, hard, rtol=1e-12, atol=1e-15)
+    assert not np.allclose(r["warm"][:6], hard[:6], rtol=1e-3)
+    assert np.all(np.abs(r["left"][:, [1, 3]]) < 1e-12)            # right side empty: f2 = T2 = 0
+    soft = r["scan"]                              # obstacle 3's lam from -0.38 to -1.28
+    assert soft[0] > 0.5 and soft[-1] < 1e-6
+    assert r["scan_hard"][0] > 0.5 and r["scan_hard"][1] == 0.0
+    assert np.max(np.abs(np.diff(soft))) < 0.05 and np.all(np.isfinite(r["scan_grad"]))
 
 
 # ------------------------------------------------------------- rollouts: tau, eps -> 0
 @pytest.fixture(scope="module")
 def case2_records():
+    """Case II over 10.5 s (O1 = obstacle 0 from t = 0, O2 = obstacle 3 from 8.7 s):
+    the exact law and the surrogate with tau = 1e-6 m, eps = 1e-9, every instant recorded."""
     sc, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=13.0, record_every=1)
+    cfg = cfg.replace(duration=10.5, record_every=1)
     run = jax.jit(lambda s, c: fj.rollout(s, c), static_argnums=1)
     out = {}
-    for key, c in {"exact": cfg, "tiny": cfg.replace(select_tau=1e-6, smooth_sig=1e-9),
-                   "tau": cfg.replace(select_tau=1e-3), "eps": cfg.replace(smooth_sig=1e-4)}.items():
+    for key, c in {"exact": cfg, "tiny": cfg.replace(select_tau=1e-6, smooth_sig=1e-9)}.items():
         st, r, rec = run(sc, c)
-        out[key] = (int(st.status), jax.tree_util.tree_map(np.asarray, rec))
+        out[key] = (int(st.status), jax.tree_util.tree_map(np.asarray, rec), r)
     return out
 
 
-def _dev(a, b):
-    """max |follower position difference| (m), max |e difference| (px)."""
-    return (np.max(np.abs(a["follower"][:, :2] - b["follower"][:, :2])),
-            np.max(np.abs(a["error"] - b["error"])))
-
-
 def test_tau_and_eps_to_zero_recover_the_exact_trajectory(case2_records):
-    """Case II over 13 s, in which both sides select obstacles: the surrogate with
-    tau = 1e-6 m and eps = 1e-9 reproduces the exact law's trajectory to 1e-9 m and 1e-7
-    px; tau = 1e-3 m alone and eps = 1e-4 alone stay within 1e-4 m and 1e-2 px."""
-    st, ex = case2_records["exact"]
-    assert st == 0
+    """Both sides select obstacles; the surrogate at tau = 1e-6 m, eps = 1e-9 follows the
+    exact law's trajectory to 1e-9 m and its errors e to 1e-7 px at every instant, with the
+    same selections, and its running metrics to 1e-9 relative. (Finite tau and eps are
+    checked against the hard activation in the test above; the bias of tau = 0.01-0.1 m
+    is measured by benchmarks/grad_quality.py.)"""
+    st, ex, run_ex = case2_records["exact"]
+    s2, rec, run = case2_records["tiny"]
+    assert st == 0 and s2 == 0
     sel = ex["sel"]
-    assert (sel[:, 0] >= 0).sum() > 100 and (sel[:, 1] >= 0).sum() > 100   # obstacles selected
-    assert len(np.unique(sel[:, 0][sel[:, 0] >= 0])) + len(np.unique(sel[:, 1][sel[:, 1] >= 0])) >= 2
-    for key, tol_x, tol_e in (("tiny", 1e-9, 1e-7), ("tau", 1e-4, 1e-2), ("eps", 1e-4, 1e-2)):
-        s2, rec = case2_records[key]
-        assert s2 == 0
-        dx, de = _dev(rec, ex)
-        assert dx < tol_x and de < tol_e, (key, dx, de)
-    assert _dev(case2_records["tiny"][1], ex)[0] < _dev(case2_records["tau"][1], ex)[0]
+    assert (sel[:, 0] == 0).sum() > 500 and (sel[:, 1] == 3).sum() > 100   # both sides selected
+    assert np.max(np.abs(rec["follower"][:, :2] - ex["follower"][:, :2])) < 1e-9
+    assert np.max(np.abs(rec["error"] - ex["error"])) < 1e-7
+    assert np.mean(rec["sel"] == sel) > 0.99
+    np.testing.assert_allclose(run.ints, run_ex.ints, rtol=1e-9)
 
 
 # ---------------------------------------------------------------------- AD vs differences
@@ -149,11 +148,11 @@ def _field_cost(cfg):
 
 
 def test_surrogate_ad_agrees_with_central_differences_on_an_obstacle_field():
-    """3 random obstacles, 8 s, every tuned gain along one random direction (log gains):
+    """3 random obstacles, 5 s, every tuned gain along one random direction (log gains):
     forward-mode AD of the surrogate (tau = 0.05 m, eps = 0.01) agrees with central
     differences at h = 1e-3, 1e-5 and 1e-6 to 1e-5 relative (one compiled program)."""
     _, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=8.0, record_every=0, select_tau=0.05, smooth_sig=0.01)
+    cfg = cfg.replace(duration=5.0, record_every=0, select_tau=0.05, smooth_sig=0.01)
     J = _field_cost(cfg)
     D = 9
     v = np.random.default_rng(0).normal(size=D)

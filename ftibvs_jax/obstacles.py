@@ -104,8 +104,9 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
     """
     N = li.d.shape[-1]
     if tau > 0.0:
-        f1, b1, idx1 = soft_select(li, True, bd.delta11, bd.delta12, tau)
-        f2, b2, idx2 = soft_select(li, False, bd.delta21, bd.delta22, tau)
+        order = soft_order(li.d, tau)
+        f1, b1, idx1 = soft_select(li, True, bd.delta11, bd.delta12, tau, order)
+        f2, b2, idx2 = soft_select(li, False, bd.delta21, bd.delta22, tau, order)
         return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p)
 
     def side(is_side, d1, d2):
@@ -154,7 +155,19 @@ def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p):
 RAMP_LENGTH = 1.0
 
 
-def soft_select(li: Lidar, left: bool, d1, d2, tau: float):
+def soft_order(d, tau: float):
+    """{(j, k): sigmoid((d_j - d_k) / tau)} for j != k, the soft "d_k < d_j" (both sides
+    share it; one sigmoid per pair: sigmoid(-x) = 1 - sigmoid(x))."""
+    N = d.shape[-1]
+    out = {}
+    for j in range(N):
+        for k in range(j + 1, N):
+            s = materialize(jax.nn.sigmoid((d[j] - d[k]) / tau))
+            out[j, k], out[k, j] = s, 1.0 - s
+    return out
+
+
+def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     """Soft selection of one side's obstacle (the surrogate, DESIGN 8): (f, readings, idx).
 
     The hard rule picks, among the side's candidates, the one with the least d_j. Its
@@ -177,6 +190,7 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float):
     where sum P < 1/2 (no candidate, roughly).
     """
     N = li.d.shape[-1]
+    order = soft_order(li.d, tau) if order is None else order
     c = tau / RAMP_LENGTH
     ramp, inc = [], []
     for j in range(N):
@@ -186,14 +200,14 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float):
         side = jax.nn.sigmoid(x if left else -x)
         # the window -d1 < lam < 1 + d2, its edges smoothed over d_s tau / RAMP_LENGTH
         u = jax.nn.sigmoid((lam + d1) / (d1 * c)) * jax.nn.sigmoid((1.0 + d2 - lam) / (d2 * c))
-        ramp.append(a)
-        inc.append(materialize(side * u))                  # read by every P_k
+        ramp.append(materialize(a))                        # read by f and by nothing else,
+        inc.append(materialize(side * u))                  # but XLA would copy it; read by every P_k
     P = []
     for j in range(N):
         pj = inc[j]
         for k in range(N):
             if k != j:
-                pj = pj * (1.0 - inc[k] * jax.nn.sigmoid((li.d[j] - li.d[k]) / tau))
+                pj = pj * (1.0 - inc[k] * order[j, k])
         P.append(materialize(pj))
     top = jnp.zeros((), li.d.dtype)
     idx = jnp.asarray(-1, jnp.int32)

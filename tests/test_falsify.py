@@ -100,6 +100,7 @@ def _search_finds_confirmed_failure(result):
     prob, summ, out = result
     g = summ["gradient"]
     assert g["failures"] >= 1 and g["worst_margin"] == 0.0
+    assert 1 <= g["distinct_failures"] <= g["failures"] and "smooth_sig" in summ["surrogate"]
     assert sum(g["by_cause"].values()) == g["failures"]
     assert set(g["by_cause"]) <= set(fj.STATUS_NAMES[1:])
     rows = list(csv.DictReader(open(out / "failures.csv")))

@@ -289,7 +289,7 @@ def test_hostile_scenario_files_are_valueerrors(tmp_path_factory, text):
     d = tomllib.loads(text)
     for k, v in d.get("sim", {}).items():
         assert type(v) is type(getattr(fj.SimConfig(), k)) or (type(v) is int and k in (
-            "duration", "dt", "control_period", "smooth_sig")), (k, v)
+            "duration", "dt", "control_period", "smooth_sig", "select_tau")), (k, v)
         assert getattr(cfg, k) == v
     for table in SHAPES:
         for k, v in d.get(table, {}).items():

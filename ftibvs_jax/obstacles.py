@@ -157,13 +157,13 @@ RAMP_LENGTH = 1.0
 
 def soft_order(d, tau: float):
     """{(j, k): sigmoid((d_j - d_k) / tau)} for j != k, the soft "d_k < d_j" (both sides
-    share it; one sigmoid per pair: sigmoid(-x) = 1 - sigmoid(x))."""
+    share it; each entry computed directly, so a complement is never 1 - 1)."""
     N = d.shape[-1]
     out = {}
     for j in range(N):
         for k in range(j + 1, N):
-            s = materialize(jax.nn.sigmoid((d[j] - d[k]) / tau))
-            out[j, k], out[k, j] = s, 1.0 - s
+            x = (d[j] - d[k]) / tau
+            out[j, k], out[k, j] = materialize(jax.nn.sigmoid(x)), materialize(jax.nn.sigmoid(-x))
     return out
 
 
@@ -183,42 +183,50 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     is not a candidate (i_k ~ 0) leaves the others' weights alone, whatever its d_k. The
     side's ramp is f = sum_j P_j a_j, a_j = f(lam_j, -delta_s1, delta_s1) - f(lam_j, 1,
     delta_s2) the window ramp (27) of obstacle j, and each reading of _KEYS (lam, d_j,
-    r_jf, C(c_j), r_Oj; so r_j and rho_j of (23) too) is its P-weighted average
-    (normalised by sum P). As tau -> 0, i_j -> [on this side and in the window], the
-    sigmoid -> [d_k < d_j] and P is one-hot on the least d_j: the hard rule. Everything
-    is smooth in the readings; idx (for the record) is the largest weight's index, -1
-    where sum P < 1/2 (no candidate, roughly).
+    r_jf, C(c_j), r_Oj; so r_j and rho_j of (23) too) is its average with the weights
+    P_j / sum_k P_k. As tau -> 0, i_j -> [on this side and in the window], the sigmoid
+    -> [d_k < d_j] and P is one-hot on the least d_j: the hard rule. idx (for the record)
+    is the largest weight's index, -1 where sum P < 1/2 (no candidate, roughly).
+
+    Numerics: log P_j is formed from log-sigmoids and from 1 - i_k o_jk = o_kj + o_jk (1 -
+    i_k) (both terms computed directly, floored at the dtype's tiny), and the averaging
+    weights are a softmax of log P: far from every candidate (P ~ 1e-200) neither a value
+    nor a gradient overflows (a plain P / sum P has a 1 / (sum P)^2 in its derivative).
     """
     N = li.d.shape[-1]
     order = soft_order(li.d, tau) if order is None else order
     c = tau / RAMP_LENGTH
-    ramp, inc = [], []
+    tiny = jnp.finfo(li.d.dtype).tiny
+    ramp, lg_inc, co_inc = [], [], []
     for j in range(N):
         lam = li.lam[j]
         a = smooth_step(lam, -d1, d1) - smooth_step(lam, 1.0, d2)
         x = li.offset[j] / tau
-        side = jax.nn.sigmoid(x if left else -x)
-        # the window -d1 < lam < 1 + d2, its edges smoothed over d_s tau / RAMP_LENGTH
-        u = jax.nn.sigmoid((lam + d1) / (d1 * c)) * jax.nn.sigmoid((1.0 + d2 - lam) / (d2 * c))
-        ramp.append(materialize(a))                        # read by f and by nothing else,
-        inc.append(materialize(side * u))                  # but XLA would copy it; read by every P_k
-    P = []
+        # log of: side membership, and the window -d1 < lam < 1 + d2 with smoothed edges
+        lg = (jax.nn.log_sigmoid(x if left else -x) + jax.nn.log_sigmoid((lam + d1) / (d1 * c))
+              + jax.nn.log_sigmoid((1.0 + d2 - lam) / (d2 * c)))
+        ramp.append(materialize(a))
+        lg_inc.append(materialize(lg))
+        co_inc.append(materialize(-jnp.expm1(lg)))           # 1 - i_j, accurate near i_j = 1
+    lg_P = []
     for j in range(N):
-        pj = inc[j]
+        lp = lg_inc[j]
         for k in range(N):
             if k != j:
-                pj = pj * (1.0 - inc[k] * order[j, k])
-        P.append(materialize(pj))
-    top = jnp.zeros((), li.d.dtype)
-    idx = jnp.asarray(-1, jnp.int32)
-    for j in range(N):
-        better = P[j] > top
-        top = jnp.where(better, P[j], top)
+                lp = lp + jnp.log(jnp.maximum(order[k, j] + order[j, k] * co_inc[k], tiny))
+        lg_P.append(materialize(lp))
+    top = lg_P[0]
+    idx = jnp.asarray(0, jnp.int32)
+    for j in range(1, N):
+        better = lg_P[j] > top
+        top = jnp.where(better, lg_P[j], top)
         idx = jnp.where(better, j, idx)
-    tot = sum(P)
-    idx = jnp.where(tot > 0.5, idx, -1)                   # "none" as the hard rule's, roughly
-    inv_s = materialize(safe_div(1.0, tot))
-    w = [P[j] * inv_s for j in range(N)]
+    P = [materialize(jnp.exp(lp)) for lp in lg_P]
+    idx = jnp.where(sum(P) > 0.5, idx, -1)
+    # softmax of log P, shifted by its maximum (stop_gradient: the shift cancels): sum >= 1
+    e = [jnp.exp(lp - jax.lax.stop_gradient(top)) for lp in lg_P]
+    inv_s = materialize(1.0 / sum(e))
+    w = [e[j] * inv_s for j in range(N)]
     best = {k: materialize(sum(w[j] * getattr(li, k)[j] for j in range(N))) for k in _KEYS}
     f = sum(P[j] * ramp[j] for j in range(N))
     return f, best, idx

@@ -74,7 +74,11 @@ def _probe(sc, L, F):
     soft, grads = jax.vmap(jax.value_and_grad(lambda x: f2_of(x, 0.05)))(shifts)
     return {"hard": _act(li, 0.0, sc), "tiny": jnp.stack([_act(li, t, sc) for t in (1e-6, 1e-9)]),
             "warm": _act(li, 0.5, sc), "left": jnp.stack([_act(li_left, t, sc) for t in (0.0, 1e-6, 0.05)]),
-            "scan": soft, "scan_grad": grads, "scan_hard": jnp.stack([f2_of(0.0, 0.0), f2_of(-0.9, 0.0)])}
+            "scan": soft, "scan_grad": grads, "scan_hard": jnp.stack([f2_of(0.0, 0.0), f2_of(-0.9, 0.0)]),
+            # every obstacle 8-30 m on the left: the right side's weights are ~1e-170; the
+            # gradient of a normalisation P / sum P would overflow (1 / (sum P)^2)
+            "far_grad": jax.grad(lambda l: _act(l, 0.02, sc)[:4].sum())(
+                li_left.replace(offset=li_left.offset + 7.0))}
 
 
 def test_soft_selection_tends_to_the_hard_choice_and_is_smooth():
@@ -96,6 +100,8 @@ def test_soft_selection_tends_to_the_hard_choice_and_is_smooth():
     assert soft[0] > 0.5 and soft[-1] < 1e-6
     assert r["scan_hard"][0] > 0.5 and r["scan_hard"][1] == 0.0
     assert np.max(np.abs(np.diff(soft))) < 0.05 and np.all(np.isfinite(r["scan_grad"]))
+    far = jax.tree_util.tree_leaves(r["far_grad"])
+    assert all(np.all(np.isfinite(x)) for x in far) and any(np.any(x != 0) for x in far)
 
 
 # ------------------------------------------------------------- rollouts: tau, eps -> 0

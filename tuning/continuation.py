@@ -31,7 +31,7 @@ SCHEDULES = ("geometric", "linear")
 CONT_KEYS = {"stages", "schedule"}
 # SimConfig fields the surrogate may not change (the same rollouts, the same outputs)
 FIXED_FIELDS = ("duration", "dt", "control_period", "dtype", "record_every", "checkpoint", "noise",
-                "delay", "progress")
+                "delay", "progress", "continuous")
 
 
 def surrogate_fields() -> tuple:

@@ -19,6 +19,8 @@ tau / eps), at the paper gains z0:
     agreement |FD(1e-4) - AD| / |AD|;
   * gradient norm at z0;
   * cost bias of the surrogate |J_sur - J_exact| / J_exact at z0.
+Rows: all fields, then those where the exact law fails (an event within the horizon) at
+none of the difference points around z0 and those where it does.
 The table prints the median and the 10 % / 90 % quantiles over the scenarios. Every number
 is from one run of this script; the sizes are printed with the table.
 """
@@ -64,13 +66,14 @@ def build(n: int, count: int, duration: float, seed: int):
     return prob.obj, jnp.asarray(prob.theta0), base, batch, scales
 
 
-def per_scenario_cost(obj, barrier_w: float):
+def per_scenario_cost(obj, barrier_w: float, with_status: bool = False):
     def cost(z, base, sc, scales):
         g = obj.spec.gains_of(z, base)
-        _, run, _ = fj.rollout(sc.replace(gains=g), obj.cfg)
+        st, run, _ = fj.rollout(sc.replace(gains=g), obj.cfg)
         run1 = jax.tree_util.tree_map(lambda x: x[None], run)
         c, _ = obj.costs(run1, scales)
-        return c[0] + barrier_w * metrics.barrier(run1)[0]
+        J = c[0] + barrier_w * metrics.barrier(run1)[0]
+        return (J, st.status) if with_status else J
     return cost
 
 
@@ -87,17 +90,18 @@ def measure(obj, z0, base, batch, scales, K, delta, barrier_w, seed):
     hs = np.array([1e-4, 1e-5, 1e-7])
     Zfd = jnp.asarray(np.concatenate([hs[:, None] * v, -hs[:, None] * v]) + np.asarray(z0))  # [6, D]
 
+    cost_st = per_scenario_cost(obj, barrier_w, True)
     grad = jax.grad(cost)
     g_all = jax.jit(jax.vmap(lambda sc: jax.vmap(lambda z: grad(z, base, sc, scales))(Z)))
-    fd_all = jax.jit(jax.vmap(lambda sc: (jax.vmap(lambda z: cost(z, base, sc, scales))(Zfd),
+    fd_all = jax.jit(jax.vmap(lambda sc: (jax.vmap(lambda z: cost_st(z, base, sc, scales))(Zfd),
                                           jax.jvp(lambda z: cost(z, base, sc, scales), (z0,), (jnp.asarray(v),)))))
     t0 = time.time()
     G = np.asarray(g_all(batch))                         # [n, K+1, D]
     t_grad = time.time() - t0
     t0 = time.time()
-    vals, (J0, ad) = fd_all(batch)
+    (vals, stat), (J0, ad) = fd_all(batch)
     t_fd = time.time() - t0
-    vals, J0, ad = np.asarray(vals), np.asarray(J0), np.asarray(ad)
+    vals, J0, ad, stat = np.asarray(vals), np.asarray(J0), np.asarray(ad), np.asarray(stat)
     fd = (vals[:, :3] - vals[:, 3:]) / (2 * hs)          # [n, 3]
     nrm = np.linalg.norm(G, axis=-1)
     Gn = G / np.maximum(nrm, 1e-300)[..., None]
@@ -107,6 +111,7 @@ def measure(obj, z0, base, batch, scales, K, delta, barrier_w, seed):
     aad = np.maximum(np.abs(ad), 1e-300)
     return {"cos": cos, "fd_jump": np.abs(fd[:, 1] - fd[:, 2]) / aad, "fd_err": np.abs(fd[:, 0] - ad) / aad,
             "gnorm": nrm[:, 0], "J": J0, "finite": np.all(np.isfinite(G), axis=(1, 2)),
+            "fails": np.any(stat != 0, axis=1),                # near z0 (the +-h points)
             "t_grad": t_grad, "t_fd": t_fd}
 
 
@@ -147,13 +152,18 @@ def main(argv=None):
         print(f"  {name}: grads {r['t_grad']:.0f} s, differences {r['t_fd']:.0f} s", flush=True)
 
     J_ex = res["exact"]["J"]
-    head = ("law", "mean cos(grad) nearby", "cos < 0.9", "FD jump 1e-5 vs 1e-7 (/|AD|)",
+    head = ("law, fields", "mean cos(grad) nearby", "cos < 0.9", "FD jump 1e-5 vs 1e-7 (/|AD|)",
             "|FD(1e-4) - AD| / |AD|", "|grad| at z0", "|J - J_exact| / J_exact")
     rows = []
-    for name, r in res.items():
-        bias = np.abs(r["J"] - J_ex) / np.abs(J_ex)
-        rows.append((name, _q(r["cos"]), f"{np.mean(r['cos'] < 0.9):.0%}", _q(r["fd_jump"]), _q(r["fd_err"]),
-                     _q(r["gnorm"]), "0" if name == "exact" else _q(bias)))
+    ok = ~res["exact"]["fails"]
+    for sub, m in (("all", np.ones_like(ok)), (f"no exact failure ({int(ok.sum())})", ok),
+                   (f"exact failure ({int((~ok).sum())})", ~ok)):
+        if not m.any():
+            continue
+        for name, r in res.items():
+            bias = np.abs(r["J"] - J_ex) / np.abs(J_ex)
+            rows.append((f"{name}, {sub}", _q(r["cos"][m]), f"{np.mean(r['cos'][m] < 0.9):.0%}", _q(r["fd_jump"][m]),
+                         _q(r["fd_err"][m]), _q(r["gnorm"][m]), "0" if name == "exact" else _q(bias[m])))
     print(f"\nGradient quality on {a.n} random obstacle fields ({a.count} obstacles, {a.duration:g} s, "
           f"obstacles_safety objective{f' + {a.barrier:g} barrier' if a.barrier else ''}, paper gains): "
           f"median [10 %, 90 %] over the fields")

@@ -62,46 +62,51 @@ def _act(li, tau, sc):
     return jnp.stack([a.f1, a.f2, a.T1, a.T2, a.rho1, a.rho2, a.idx1, a.idx2])
 
 
-@jax.jit
 def _probe(sc, L, F):
-    """Every activation the selection test reads, in one compiled program."""
+    """Every activation the selection test reads: one vmapped program per tau (0, 1e-6,
+    0.05 m) over a stack of LiDAR readings [pose, all-left, far all-left, 301 scan]."""
     li = obstacles.lidar(L[0], L[1], F[0], F[1], jnp.cos(L[2]), jnp.sin(L[2]), sc.obstacles)
     li_left = li.replace(left=jnp.ones_like(li.left), offset=jnp.abs(li.offset) + 1.0)
-    shifts = jnp.linspace(0.0, -0.9, 301)
+    # every obstacle >= 20 m on the left: the right side's weights are ~1e-170, where the
+    # gradient of a normalisation P / sum P overflows (1 / (sum P)^2)
+    li_far = li_left.replace(offset=li_left.offset + 20.0)
+    shifts = jnp.linspace(0.0, -0.9, 301)        # obstacle 3's lam from -0.38 to -1.28
+    scan = jax.vmap(lambda x: li.replace(lam=li.lam.at[3].add(x)))(shifts)
+    stack = jax.tree_util.tree_map(lambda *x: jnp.concatenate([jnp.stack(x[:3]), x[3]]), li, li_left, li_far, scan)
 
-    def f2_of(shift, tau):
-        return _act(li.replace(lam=li.lam.at[3].add(shift)), tau, sc)[1]
-    soft, grads = jax.vmap(jax.value_and_grad(lambda x: f2_of(x, 0.05)))(shifts)
-    return {"hard": _act(li, 0.0, sc), "tiny": jnp.stack([_act(li, t, sc) for t in (1e-6, 1e-9)]),
-            "warm": _act(li, 0.5, sc), "left": jnp.stack([_act(li_left, t, sc) for t in (0.0, 1e-6, 0.05)]),
-            "scan": soft, "scan_grad": grads, "scan_hard": jnp.stack([f2_of(0.0, 0.0), f2_of(-0.9, 0.0)]),
-            # every obstacle 8-30 m on the left: the right side's weights are ~1e-170; the
-            # gradient of a normalisation P / sum P would overflow (1 / (sum P)^2)
-            "far_grad": jax.grad(lambda l: _act(l, 0.02, sc)[:4].sum())(
-                li_left.replace(offset=li_left.offset + 7.0))}
+    def vg(tau, grad):
+        one = lambda l: _act(l, tau, sc)
+        if not grad:
+            return jax.jit(jax.vmap(one))(stack), None
+        return jax.jit(jax.vmap(lambda l: (one(l), jax.grad(lambda m: one(m)[:4].sum())(l))))(stack)
+    return {tau: jax.tree_util.tree_map(np.asarray, vg(tau, tau == 0.05)) for tau in (0.0, 1e-6, 0.05)}
 
 
 def test_soft_selection_tends_to_the_hard_choice_and_is_smooth():
     """At a Case II pose (t = 10 s of the exact rollout) where O1 = obstacle 0 and O2 =
-    obstacle 3 are selected: tau -> 0 gives the hard activation; a finite tau a weighted
-    average; an obstacle on the other side never takes a side's weight (the hard rule's
-    "no candidate" is f = 0 for the soft rule too); and the soft f2 is continuous, with
-    finite derivatives, where obstacle 3 leaves the window (the hard f2 jumps there)."""
+    obstacle 3 are selected: tau -> 0 gives the hard activation; tau = 0.05 m a weighted
+    average close to it; an obstacle on the other side never takes a side's weight (the hard rule's
+    "no candidate" is f = 0 for the soft rule too), with finite gradients even 20 m away;
+    and the soft f2 is continuous, with finite derivatives, where obstacle 3 leaves the
+    window (the hard f2 jumps there)."""
     sc, _, _ = fj.load("case2")
+    sc = jax.tree_util.tree_map(jnp.asarray, sc)
     L, F = np.array([8.4147, 4.597, 1.0]), np.array([5.9941, 2.7225, 0.4028])
-    r = jax.tree_util.tree_map(np.asarray, _probe(sc, L, F))
-    hard = r["hard"]
-    assert tuple(hard[6:]) == (0, 3)
-    for tiny in r["tiny"]:
-        np.testing.assert_allclose(tiny, hard, rtol=1e-12, atol=1e-15)
-    assert not np.allclose(r["warm"][:6], hard[:6], rtol=1e-3)
-    assert np.all(np.abs(r["left"][:, [1, 3]]) < 1e-12)            # right side empty: f2 = T2 = 0
-    soft = r["scan"]                              # obstacle 3's lam from -0.38 to -1.28
-    assert soft[0] > 0.5 and soft[-1] < 1e-6
-    assert r["scan_hard"][0] > 0.5 and r["scan_hard"][1] == 0.0
-    assert np.max(np.abs(np.diff(soft))) < 0.05 and np.all(np.isfinite(r["scan_grad"]))
-    far = jax.tree_util.tree_leaves(r["far_grad"])
-    assert all(np.all(np.isfinite(x)) for x in far) and any(np.any(x != 0) for x in far)
+    r = _probe(sc, L, F)
+    (hard, _), (tiny, _), (soft, grad) = r[0.0], r[1e-6], r[0.05]
+    assert tuple(hard[0, 6:]) == (0, 3)
+    np.testing.assert_allclose(tiny[0], hard[0], rtol=1e-12, atol=1e-15)
+    # all-left (rho2 of the empty side is not used: T2 = 0)
+    np.testing.assert_allclose(tiny[1, :5], hard[1, :5], rtol=1e-12, atol=1e-15)
+    rel = np.max(np.abs(soft[0, :6] - hard[0, :6]) / np.abs(hard[0, :6]))
+    assert 1e-8 < rel < 1e-3               # tau = 0.05 m: a weighted average, near the hard one here
+    assert np.all(np.abs(hard[1:3, [1, 3]]) < 1e-12) and np.all(np.abs(soft[1:3, [1, 3]]) < 1e-12)
+    f2 = soft[3:, 1]
+    assert f2[0] > 0.5 and f2[-1] < 1e-6 and hard[3, 1] > 0.5 and hard[-1, 1] == 0.0
+    assert np.max(np.abs(np.diff(f2))) < 0.05
+    leaves = jax.tree_util.tree_leaves(grad)
+    assert all(np.all(np.isfinite(x)) for x in leaves)
+    assert np.any(np.asarray(grad.offset)[2] != 0)                 # the far case has a gradient
 
 
 # ------------------------------------------------------------- rollouts: tau, eps -> 0

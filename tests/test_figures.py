@@ -139,7 +139,7 @@ def test_every_figure_command_takes_format_and_dpi(tool, argv, module, fn, tmp_p
         return 0 if tool == "ftibvs" else {}
     monkeypatch.setattr(importlib.import_module(module), fn, record)
     if tool == "sweep":        # the command prints the table after run_sweep; nothing to export
-        monkeypatch.setattr("sweeps.spec.load_spec", lambda s: types.SimpleNamespace(controllers=None))
+        monkeypatch.setattr("sweeps.spec.load_spec", lambda s, *a, **k: types.SimpleNamespace(controllers=None))
     if tool == "falsify":      # skip the eager feasibility sampling of the config
         monkeypatch.setattr("falsify.config.load_config", lambda *a: object())
     if tool == "tune":

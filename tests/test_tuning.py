@@ -19,7 +19,7 @@ import pytest
 
 import ftibvs_jax as fj
 from tuning import make_spec, make_weights, value_and_grad
-from tuning.objective import Objective, grad_fn, loss_fn, population_fn
+from tuning.objective import Objective, grad_fn, population_fn
 from tuning import build_problem, load_config, read_log, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,24 +123,20 @@ def test_gradient_matches_central_fd_float64():
     obj, th, args = _fd_setup(smooth=0.05)
     (l, info), g = grad_fn(obj, "reverse")(th, *args)
     assert np.all(np.asarray(info["status"]) == 0)
-    f = loss_fn(obj)
+    # the central differences and the loss at th, all from one vmapped population program
     h = 1e-5
-    fd = []
-    for i in range(th.size):
-        e = jnp.zeros_like(th).at[i].set(h)
-        fd.append((float(f(th + e, *args)[0]) - float(f(th - e, *args)[0])) / (2 * h))
-    fd, g = np.asarray(fd), np.asarray(g)
+    E = h * jnp.eye(th.size)
+    pop, nf = population_fn(obj)(jnp.concatenate([th + E, th - E, th[None]]), *args)
+    pop = np.asarray(pop, np.float64)
+    fd, g = (pop[:th.size] - pop[th.size:2 * th.size]) / (2 * h), np.asarray(g)
     rel = np.abs(g - fd) / np.maximum(np.abs(fd), 1e-8 * max(1.0, float(l)))
     assert np.all(np.isfinite(g))
     assert np.all(rel <= 1e-5), (g, fd, rel)
-    # forward mode and the population loss on the same objective (one test: the reverse-mode
-    # program compiled above is reused, whichever pytest-xdist worker runs it)
+    assert float(pop[-1]) == pytest.approx(float(l), rel=1e-12)   # the population loss is the loss
+    assert np.asarray(nf).shape == (2 * th.size + 1,)
+    # forward mode on the same objective
     (l_f, _), g_f = grad_fn(obj, "forward")(th, *args)
     np.testing.assert_allclose(np.asarray(g_f), g, rtol=1e-9, atol=1e-12)
-    l_r = l
-    pop, nf = population_fn(obj)(jnp.stack([th, th + 0.1]), *args)
-    assert float(pop[0]) == pytest.approx(float(l_r), rel=1e-12)
-    assert np.asarray(nf).shape == (2,)
 
 
 @pytest.mark.slow

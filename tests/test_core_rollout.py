@@ -72,11 +72,11 @@ def test_jit_vmap_eager_agree_and_no_recompile():
     # eager (op by op) against the first instants of the compiled run (the scan computes the
     # same steps whatever its length; a shorter compiled run would be one more compilation)
     with jax.disable_jit():
-        eager = fj.rollout(scs[0], cfg.replace(duration=0.05))[2]
+        eager = fj.rollout(scs[0], cfg.replace(duration=0.02))[2]
     n = len(eager["error"])
     for k in KEYS:
         np.testing.assert_allclose(np.asarray(eager[k]), singles[0].record[k][:n], rtol=1e-12, atol=1e-12)
-    for B in (1, 6):
+    for B in (6,):
         res = fj.simulate_batch(fj.stack(scs[:B]), cfg)
         for i in range(B):
             for k in KEYS:

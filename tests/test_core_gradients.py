@@ -83,7 +83,7 @@ def test_gradient_finite_through_failures_in_a_batch():
     """A batch with a colliding scenario: the batch-mean cost has a finite gradient and
     the colliding scenario does not change the others' gradients."""
     sc, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=20.0, record_every=0)
+    cfg = cfg.replace(duration=10.0, record_every=0)   # the blind follower collides at 9.78 s
     bad = sc.replace(gains=sc.gains.replace(k1=np.asarray(1e-9), k2=np.asarray(1e-9)))
     batch = fj.stack([sc, bad])
 

@@ -76,11 +76,10 @@ def test_jit_vmap_eager_agree_and_no_recompile():
     n = len(eager["error"])
     for k in KEYS:
         np.testing.assert_allclose(np.asarray(eager[k]), singles[0].record[k][:n], rtol=1e-12, atol=1e-12)
-    for B in (6,):
-        res = fj.simulate_batch(fj.stack(scs[:B]), cfg)
-        for i in range(B):
-            for k in KEYS:
-                np.testing.assert_allclose(res.record[k][i], singles[i].record[k], rtol=1e-12, atol=1e-12)
+    res = fj.simulate_batch(fj.stack(scs), cfg)       # the batched API (one vmap)
+    for i in range(6):
+        for k in KEYS:
+            np.testing.assert_allclose(res.record[k][i], singles[i].record[k], rtol=1e-12, atol=1e-12)
     # a [2, 3] batch through nested vmap
     bs = jax.tree_util.tree_map(lambda x: x.reshape((2, 3) + x.shape[1:]), fj.stack(scs))
     f = jax.jit(jax.vmap(jax.vmap(lambda s: fj.rollout(s, cfg)[2]["error"])))

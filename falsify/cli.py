@@ -76,8 +76,8 @@ def plot_comparison(traces, path, title="", causes=None):
         if informative:
             ax[2].step(tr.rollouts, tr.worst, where="post", color=c, label=tr.method)
     from matplotlib.ticker import StrMethodFormatter
-    ax[0].set_yscale("log")              # units and hundreds side by side; 0 lies below the axis
-    ax[0].set_ylim(0.7, max([1] + [tr.failures[-1] for tr in traces]) * 8)   # room for the legend
+    ax[0].set_yscale("symlog", linthresh=1)   # units and hundreds side by side, and 0 on the axis
+    ax[0].set_ylim(0, max([1] + [tr.failures[-1] for tr in traces]) * 8)   # room for the legend
     ax[0].yaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
     ax[0].set_xlabel("rollouts (gradient step = ratio x forward)")
     ax[0].set_ylabel("confirmed failures")

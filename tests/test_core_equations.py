@@ -177,6 +177,11 @@ def test_controller_matches_reference(name):
     sc, cfg = to_jax(d)
     ctl = fj.FTIBVSC()
     T = cfg.control_period
+
+    @jax.jit          # one compilation for the 200 states (op by op they took ~6 s a scenario)
+    def law(st):
+        obs, _ = sim._sense(st, sc, cfg, None)
+        return ctl.control(obs, st.ctrl, sc, cfg)
     checked = 0
     for L, F in _random_poses(rng, 200, sc):
         m, n, _, _ = R.project(d, L, F)
@@ -190,9 +195,7 @@ def test_controller_matches_reference(name):
             ref = R.controller(d, L, F, beta, h_hat, vh)
         except np.linalg.LinAlgError:
             continue
-        st = _jax_state(sc, cfg, L, F, beta, h_hat, vh)
-        obs, _ = sim._sense(st, sc, cfg, None)
-        v, w, new, aux = ctl.control(obs, st.ctrl, sc, cfg)
+        v, w, new, aux = law(_jax_state(sc, cfg, L, F, beta, h_hat, vh))
         assert float(v) == pytest.approx(ref["v_f"], rel=1e-9, abs=1e-12)
         assert float(w) == pytest.approx(ref["w_f"], rel=1e-9, abs=1e-12)
         np.testing.assert_allclose(aux["eta"], ref["eta"], rtol=1e-11, atol=1e-12)

@@ -123,10 +123,13 @@ def test_obstacle_terms_match_reference(selection, line0):
     rng = np.random.default_rng(2)
     d = variant("case2", **{"sim.selection": selection, "sim.line0": line0})
     sc, cfg = to_jax(d)
+    @jax.jit          # one compilation for the 200 poses (op by op: seconds per variant)
+    def terms(L, F):
+        li = obstacles.lidar(L[0], L[1], F[0], F[1], jnp.cos(L[2]), jnp.sin(L[2]), sc.obstacles, line0 == "segment")
+        return li, obstacles.activate(li, sc.robots.r_f, sc.boundary, sc.gains.kappa_p, selection)
     n_sel = 0
     for L, F in _random_poses(rng, 200, sc):
-        li = obstacles.lidar(L[0], L[1], F[0], F[1], np.cos(L[2]), np.sin(L[2]), sc.obstacles, line0 == "segment")
-        act = obstacles.activate(li, sc.robots.r_f, sc.boundary, sc.gains.kappa_p, selection)
+        li, act = terms(jnp.asarray(L), jnp.asarray(F))
         ot = R.obstacle_terms(d, L, F)
         np.testing.assert_allclose(li.lam, ot["lam"], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(li.d, ot["d"], rtol=1e-12, atol=1e-12)

@@ -41,7 +41,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import ftibvs_jax as fj
 from ftibvs_jax import metrics
-from ftibvs_jax.study import Progress, atomic_savez, atomic_write, provenance
+from ftibvs_jax.study import Progress, atomic_savez, atomic_write, provenance, resume_line
 
 from . import store
 from .build import SweepPlan, merge_reports
@@ -203,8 +203,8 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         done = store.done_chunks(out)
     n_done = sum(idx.size for g, c, idx in plan.chunks(n, csize) if (g, c) in done) if done else 0
     if n_done:
-        say(f"resuming {out}: {n_done} of {n} scenarios already done ({len(done)} chunk(s)), computing the other "
-            f"{n - n_done}")
+        say(resume_line("ftibvs-sweep", out, n_done, n, "scenarios already done",
+                        f"{len(done)} chunk(s); computing the other {n - n_done}").removeprefix("ftibvs-sweep: "))
     # the first chunk includes the compile: the rate counts from the next ones
     prog = Progress(n, "ftibvs-sweep", "scenarios", done=n_done, enabled=progress and pid == 0, skip_first=True)
     shard = NamedSharding(mesh, PartitionSpec("batch"))

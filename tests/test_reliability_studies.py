@@ -376,18 +376,24 @@ def _put(d, path, v):
     d[keys[-1]] = v
 
 
+def _load_edited(loader, base, edits):
+    """Load a copy of ``base`` with the (dotted key, value) edits applied: it loads or raises
+    ValueError (any other exception fails the property test)."""
+    d = copy.deepcopy(base)
+    for k, v in edits:
+        _put(d, k, v)
+    try:
+        loader(d)
+    except ValueError:
+        pass
+
+
 @settings(max_examples=60, deadline=None, database=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.sampled_from(SWEEP_KEYS), HOSTILE), min_size=1, max_size=3))
 @example([("vary.robots.h.dist", [])])       # was a TypeError (a list is not hashable)
 def test_hostile_sweep_specs_are_valueerrors(edits):
-    d = copy.deepcopy(TINY)
-    for k, v in edits:
-        _put(d, k, v)
-    try:
-        load_spec(d)
-    except ValueError:
-        pass
+    _load_edited(load_spec, TINY, edits)
 
 
 @settings(max_examples=40, deadline=None, database=None, derandomize=True,
@@ -395,10 +401,4 @@ def test_hostile_sweep_specs_are_valueerrors(edits):
 @given(st.lists(st.tuples(st.sampled_from(TUNE_KEYS), HOSTILE), min_size=1, max_size=2))
 def test_hostile_tuning_configs_are_valueerrors(edits):
     from tuning.config import load_config
-    d = copy.deepcopy(TUNE)
-    for k, v in edits:
-        _put(d, k, v)
-    try:
-        load_config(d)
-    except ValueError:
-        pass
+    _load_edited(load_config, TUNE, edits)

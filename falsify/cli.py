@@ -199,7 +199,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
         for b, (c, n, m) in enumerate(zip(tr.rollouts, tr.failures, tr.worst)):
             w.writerow([tr.method, b, round(c, 2), n, round(m, 6)])
     atomic_write(out / "history.csv", buf.getvalue())
-    plot_comparison(traces, out / "comparison.png", f"{prob.name}: gradient falsification vs random sampling")
+    fig = Path(plot_comparison(traces, out / "comparison.png", f"{prob.name}: gradient falsification vs random sampling"))
 
     def per_method(tr, wall):
         rs = [r for r in rows if r["source"] == tr.method]
@@ -228,7 +228,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
         f"{g['worst_margin']:.4f}" + ("" if r is None else
                                       f"; random: {r['failures']} failures {r['by_cause']}, worst margin "
                                       f"{r['worst_margin']:.4f}"))
-    log(f"wrote {out}/summary.json, history.csv, comparison.png, failures.csv, failures/ ({len(saved)} saved)")
+    log(f"wrote {out}/summary.json, history.csv, {fig.name}, failures.csv, failures/ ({len(saved)} saved)")
     return summ
 
 

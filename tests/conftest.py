@@ -20,3 +20,23 @@ jax.config.update("jax_enable_x64", True)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+
+
+# Under xdist (--dist loadfile --no-loadscope-reorder) files are handed out in collection
+# order, one at a time as a worker runs dry; the longest going first keeps the two workers
+# busy to the end (measured: one worker idle for the last 36 s when xdist's own order, by
+# number of tests, left test_core_compiled for last). Seconds per file on this 2-core
+# machine (a pytest run with per-test timings); a file not listed counts as 5 s. A stale
+# table only costs balance, never a test.
+_SECONDS = {
+    "test_sweeps.py": 39, "test_tuning.py": 38, "test_core_gradients.py": 36, "test_properties.py": 27,
+    "test_core_rollout.py": 26, "test_core_compiled.py": 25, "test_core_baselines.py": 21,
+    "test_falsify.py": 15, "test_core_events.py": 15, "test_time.py": 14, "test_surrogate.py": 12,
+    "test_numba_step.py": 12, "test_docs.py": 10, "test_core_equations.py": 10, "test_animate.py": 9,
+    "test_workflow.py": 8, "test_sweeps_controllers.py": 8, "test_reliability_studies.py": 8,
+    "test_continuation.py": 7,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -_SECONDS.get(item.path.name, 5))   # stable: a file keeps its order

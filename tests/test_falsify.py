@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import ftibvs_jax as fj
+from ftibvs_jax.plotting import figure_options
 from falsify import check, load_config
 from falsify import cli as fcli
 from falsify import from_box, sample_valid, to_box
@@ -35,7 +36,10 @@ def easy(**over):
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("falsify")
     prob = load_config(easy())
-    summ = fcli.run(prob, out, log=lambda *a: None)
+    lines = []
+    with figure_options("svg"):           # the search's one figure follows --format
+        summ = fcli.run(prob, out, log=lines.append)
+    assert "comparison.svg" in lines[-1] and "comparison.png" not in lines[-1]
     return prob, summ, out
 
 
@@ -105,7 +109,7 @@ def _search_finds_confirmed_failure(result):
     assert set(g["by_cause"]) <= set(fj.STATUS_NAMES[1:])
     rows = list(csv.DictReader(open(out / "failures.csv")))
     assert len(rows) == g["failures"] + (summ["random"]["failures"] if summ["random"] else 0)
-    for name in ("history.csv", "comparison.png", "summary.json"):
+    for name in ("history.csv", "comparison.svg", "summary.json"):
         assert (out / name).exists()
     # every found point satisfies the assumptions it was searched under
     params = [json.load(open(out / "failures" / s / "summary.json"))["parameters"] for s in summ["saved"]]
@@ -125,7 +129,7 @@ def _saved_failures_replay(result):
         res = fj.simulate(sc, cfg)
         assert res.status_name == s["cause"]
         assert float(res.event_time) == pytest.approx(s["time"], abs=1e-9)
-        assert (d / "phase_plane.png").exists() and "kind" in s and "geometry" in s
+        assert (d / "phase_plane.svg").exists() and "kind" in s and "geometry" in s
 
 
 def _random_baseline_counts_rollouts(result):

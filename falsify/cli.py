@@ -274,7 +274,7 @@ def main(argv=None) -> int:
     try:
         prob = load_config(args.config, over)
     except ValueError as exc:
-        print(f"ftibvs-falsify: {exc}", file=sys.stderr)
+        print(f"ftibvs-falsify: error: {exc}", file=sys.stderr)   # as run_main and the other commands
         return 2
 
     def body():

@@ -307,6 +307,19 @@ def test_ctrl_c_in_each_command_is_one_line(tmp_path, capsys, monkeypatch):
         assert err.startswith(msg) and err.count("\n") == 1 and "Traceback" not in err, err
 
 
+def test_unknown_config_names_are_one_error_line_listing_the_shipped_ones(tmp_path, capsys):
+    import falsify.cli
+    import sweeps.cli
+    import tuning.cli
+    for main, prog, shipped in ((sweeps.cli.main, "ftibvs-sweep", "case1_calibration"),
+                                (tuning.cli.main, "ftibvs-tune", "case1_tracking"),
+                                (falsify.cli.main, "ftibvs-falsify", "case2_rare")):
+        assert main(["nosuch", "--out", str(tmp_path / prog)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"{prog}: error: no ") and "'nosuch'" in err and shipped in err, err
+        assert err.count("\n") == 1 and not (tmp_path / prog).exists()
+
+
 # ---------------------------------------------------------------- tuning: overrides, tuned scenarios, labels
 def test_tune_overrides():
     from tuning.cli import main, with_overrides

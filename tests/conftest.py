@@ -7,7 +7,7 @@ import sys
 # simulated time, so compilation is most of its time. Two XLA:CPU settings cut it:
 # backend (LLVM) optimisation off, and the older elemental fusion emitters instead of the
 # MLIR ones (measured on the Case II value-and-grad program: 6.2 s -> 4.0 s to compile;
-# the value program 1.3 s -> 0.55 s; the whole suite 307 s -> 176 s). Neither enables
+# the value program 1.3 s -> 0.55 s; the whole suite 316 s -> 176 s). Neither enables
 # fast-math; tests/test_core_compiled.py checks that the default compiler gives the same
 # trajectory and gradient (1e-14) and that its optimised program keeps its shape.
 # FTIBVS_TEST_XLA_OPT=1 keeps the default compiler.

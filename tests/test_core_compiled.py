@@ -7,6 +7,9 @@ rules in sim.py's docstring keep every kernel vectorised and small; this test co
 Case II chunk with an HLO/LLVM-IR dump (in a subprocess: XLA_FLAGS must be set before JAX
 starts) and checks the three symptoms. Thresholds: the old program had a 337-op fusion and
 outlined functions; now the largest is below 200 ops.
+
+The second test holds the suite's faster-compiling XLA flags (tests/conftest.py) to the
+default compiler's numbers.
 """
 import json
 import os

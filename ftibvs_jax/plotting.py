@@ -62,7 +62,7 @@ def _dpi_arg(s: str) -> float:
     try:
         return check_figure_options(None, s)[1]
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).replace("figure dpi", "")) from None
+        raise argparse.ArgumentTypeError(str(exc).replace("figure dpi ", "")) from None
 
 
 def add_figure_args(parser) -> None:

@@ -508,15 +508,22 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
         s2, r2, rec = step(*c, sc, cfg, controller, ref)
         return (s2, r2), (rec if keep else None)
 
-    def block(carry, _):
+    # progress: a host callback on about 200 blocks of the run (a callback per block cost
+    # 10x the rollout with record_every = 1), chosen by the block index, which the scan
+    # carries as its unbatched input so that under vmap the cond stays a cond
+    every = max(1, n_blocks // 200)
+
+    def block(carry, i):
         # One scan per block traces ``step`` once (compile time matters for grad);
         # the block's record is its first instant's.
         carry, recs = jax.lax.scan(inner, carry, None, length=B)
         if cfg.progress:
-            jax.debug.callback(report, carry[0].k)
+            k = carry[0].k
+            jax.lax.cond((i % every == 0) | (i == n_blocks - 1), lambda: jax.debug.callback(report, k), lambda: None)
         return carry, (jax.tree_util.tree_map(lambda x: x[0], recs) if keep else None)
 
     if cfg.checkpoint:
         block = jax.checkpoint(block)
-    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), None, length=n_blocks)
+    xs = jnp.arange(n_blocks) if cfg.progress else None     # the default program is unchanged
+    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), xs, length=n_blocks)
     return st, to_running(run), recs

@@ -95,6 +95,9 @@ def test_progress_lines_and_restart():
     quiet = _Tty()
     study.Progress(2, enabled=False, stream=quiet).update(2)
     assert quiet.getvalue() == ""
+    one = _Tty()                              # one update that ends the run (a sweep of one chunk)
+    study.Progress(64, "sw", "scenarios", skip_first=True, stream=one).update(64)
+    assert "nan" not in one.getvalue() and "ETA 0 s" in one.getvalue(), one.getvalue()
 
 
 def test_cost_ratio_floor_and_keys():

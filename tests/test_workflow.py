@@ -320,6 +320,27 @@ def test_unknown_config_names_are_one_error_line_listing_the_shipped_ones(tmp_pa
         assert err.count("\n") == 1 and not (tmp_path / prog).exists()
 
 
+def test_ctrl_c_mid_run_exits_130_not_a_crash(tmp_path):
+    """A console run interrupted mid-run ends with 130 and the one line. (Before run_main's
+    os._exit, the same command interrupted at 3-5 s from a plain Python parent ended in
+    SIGSEGV, -11; under pytest the crash did not reproduce, so this holds the exit path.)"""
+    import os
+    import signal
+    import subprocess
+    import time
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root)
+    env.pop("XLA_FLAGS", None)      # the default compiler, as a user runs it (the crash needed it)
+    p = subprocess.Popen([sys.executable, "-m", "ftibvs_jax.cli", "simulate", "case2", "--duration", "600",
+                          "--out", str(tmp_path / "s")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)                           # compiled and running (600 s simulated: ~5 s more)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, err[-2000:])
+    assert err.count("ftibvs: interrupted (this command does not resume)") == 1 and "Fatal" not in err
+
+
 # ---------------------------------------------------------------- tuning: overrides, tuned scenarios, labels
 def test_tune_overrides():
     from tuning.cli import main, with_overrides

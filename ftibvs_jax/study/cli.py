@@ -12,10 +12,16 @@ is two lines::
 ``run_main`` returns the body's exit code; a ``ValueError`` becomes ``PROG: error: MSG``
 and exit code 2; Ctrl-C (``KeyboardInterrupt``) becomes ONE line, with the command that
 resumes the run (or reruns it, for a command that does not resume), and exit code 130
-(the shell's code for SIGINT), never a traceback.
+(the shell's code for SIGINT), never a traceback. In a console run (``argv`` None: the
+process's own command line) the process then ends at once with ``os._exit``: a Ctrl-C
+interrupts only the wait for a result, XLA goes on computing in its own threads, and the
+interpreter's normal exit under a running computation crashes (SIGSEGV instead of 130,
+seen on ``ftibvs simulate case2`` and ``ftibvs-sweep`` interrupted mid-run). Every result
+file is written atomically, so nothing half-written is left behind.
 """
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 
@@ -57,7 +63,8 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
 
     Args:
       prog: the command's name (for the messages); argv: its arguments (for the resume
-        line; None: ``sys.argv[1:]``); resumable: whether rerunning the same command
+        line; None: ``sys.argv[1:]``, a console run, which a Ctrl-C ends with
+        ``os._exit(130)``); resumable: whether rerunning the same command
         resumes the run (the message says "resume" or "rerun");
       errors: exception types printed as ``PROG: error: MSG`` with exit code 2;
       stream: where messages go (default sys.stderr); error_prefix: what precedes an
@@ -72,6 +79,10 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
         if getattr(out, "isatty", lambda: False)():
             out.write("\n")                 # end a progress line rewritten in place
         print(interrupted_message(prog, argv, resumable), file=out, flush=True)
+        if argv is None:                    # a console run: leave now (see the module docstring)
+            for f in (sys.stdout, sys.stderr):
+                f.flush()
+            os._exit(INTERRUPTED)
         return INTERRUPTED
     except errors as exc:
         print(f"{prog + ': error: ' if error_prefix is None else error_prefix}{exc}", file=out, flush=True)

@@ -62,7 +62,9 @@ class Progress:
         if tty and not final and now - self.last < 0.1:
             return
         self.last = now
-        eta = (self.total - done) / rate if rate > 0 else float("nan")
+        if final and not rate > 0 and now > self.t0:    # one update only (skip_first): the whole run's rate
+            rate = (done - self.done0) / (now - self.t0)
+        eta = 0.0 if final else (self.total - done) / rate if rate > 0 else float("nan")
         unit = f" {self.unit}" if self.unit else ""
         msg = (f"[{self.label}] {done}/{self.total}{unit} ({100.0 * done / max(self.total, 1):5.1f}%), "
                f"{rate:,.1f}{unit}/s, ETA {eta:,.0f} s, {now - self.t0:,.1f} s" + (f"  {note}" if note else ""))

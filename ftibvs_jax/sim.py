@@ -509,7 +509,7 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
         return (s2, r2), (rec if keep else None)
 
     # progress: a host callback on about 200 blocks of the run (a callback per block cost
-    # 10x the rollout with record_every = 1), chosen by the block index, which the scan
+    # 9x the rollout with record_every = 1), chosen by the block index, which the scan
     # carries as its unbatched input so that under vmap the cond stays a cond
     every = max(1, n_blocks // 200)
 

@@ -178,3 +178,23 @@ def test_normalised_margins_capped_and_softmin(tiny):
     assert float(metrics.worst_margin(m, 0)) == pytest.approx(x.min()) and float(metrics.worst_margin(m, 3)) == 0.0
     y = np.asarray(metrics.time_softmin_margins(m, cfg.control_period))
     assert y.shape == (5,) and np.all(np.isfinite(y)) and np.all(y <= metrics.PENALTY_CAP)
+
+
+def test_rollout_progress_reports_the_end_and_changes_nothing(capsys):
+    """The rollout's progress callback (on ~200 of its blocks; here 500 blocks of one
+    instant, so every second one) prints the final count, single and batched, and the
+    numbers equal the run without it to rounding (another compiled program: 1 ulp here)."""
+    import jax
+    import numpy as np
+
+    import ftibvs_jax as fj
+    sc, cfg, _ = fj.load("case1")
+    cfg = cfg.replace(duration=5.0, record_every=1)
+    quiet = fj.simulate(sc, cfg)
+    loud = fj.simulate(sc, cfg.replace(progress=True))
+    err = capsys.readouterr().err
+    assert "[ftibvs] 500/500 instants (100.0%)" in err and "nan" not in err.splitlines()[-1], err
+    for a, b in zip(jax.tree_util.tree_leaves(quiet.record), jax.tree_util.tree_leaves(loud.record)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)
+    fj.simulate_batch(fj.stack([sc, sc]), cfg.replace(progress=True, record_every=0))
+    assert "[ftibvs] 500/500 instants (100.0%)" in capsys.readouterr().err

@@ -9,7 +9,12 @@ with their heavy parts (training, search) replaced by stubs, so nothing is train
 """
 import importlib
 import json
+import os
+import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +22,8 @@ import pytest
 
 import ftibvs_jax as fj
 from ftibvs_jax import cli, metrics, study
+
+ROOT = Path(__file__).resolve().parents[1]
 
 DUR = "0.2"
 
@@ -324,12 +331,7 @@ def test_ctrl_c_mid_run_exits_130_not_a_crash(tmp_path):
     """A console run interrupted mid-run ends with 130 and the one line. (Before run_main's
     os._exit, the same command interrupted at 3-5 s from a plain Python parent ended in
     SIGSEGV, -11; under pytest the crash did not reproduce, so this holds the exit path.)"""
-    import os
-    import signal
-    import subprocess
-    import time
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=root)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("XLA_FLAGS", None)      # the default compiler, as a user runs it (the crash needed it)
     p = subprocess.Popen([sys.executable, "-m", "ftibvs_jax.cli", "simulate", "case2", "--duration", "600",
                           "--out", str(tmp_path / "s")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,

@@ -113,6 +113,19 @@ class SimConfig:
         stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
         step dt (DESIGN 5). Needs control_period = dt (events, metrics and the record
         then run at every RK4 step), delay = 0 and noise = false.
+      training: the unfrozen training rollout of gradient tuning and falsification
+        (docs/design.md, "Training mode"): an event is recorded (status, event_time) but
+        the scenario keeps integrating; the law is made total (the barrier transform (32)
+        continued linearly just inside its domain, the depth clamped in front of the
+        camera, the obstacle distances of the T_j terms floored) and the smooth penalties
+        see negative margins down to ``sim.TRAIN_PEN_FLOOR`` scales. Only a non-finite
+        value stops a scenario. Never used for a reported number; sampled-data loop only.
+      straight_through: with select_tau > 0, the straight-through soft selection: the
+        forward pass is the paper's hard selection, the backward pass the soft one's.
+      event_time: also carry the differentiable time of a margin event (the zero
+        crossing of the worst normalised margin inside its control period,
+        ``Running.event_frac``); the tuning objective's failure term then has a gradient.
+        The rollout itself is unchanged.
 
     The horizon is limited by the scan's int32 counters: the instants the scan runs
     (``padded_instants``) times the RK4 substeps must not exceed MAX_STEPS = 2**31 - 1
@@ -133,6 +146,9 @@ class SimConfig:
     delay: int = 0
     progress: bool = False
     continuous: bool = False
+    training: bool = False
+    straight_through: bool = False
+    event_time: bool = False
 
     def __post_init__(self):
         # SimConfig is static (not a pytree), so eager checks here are safe. Values are
@@ -146,7 +162,8 @@ class SimConfig:
             _set(self, name, real(f"sim.{name}", getattr(self, name), lo=0.0, lo_open=True, unit="s"))
         _set(self, "smooth_sig", real("sim.smooth_sig", self.smooth_sig, lo=0.0))
         _set(self, "select_tau", real("sim.select_tau", self.select_tau, lo=0.0, unit="m"))
-        for name in ("checkpoint", "noise", "progress", "continuous"):
+        for name in ("checkpoint", "noise", "progress", "continuous", "training", "straight_through",
+                     "event_time"):
             _set(self, name, boolean(f"sim.{name}", getattr(self, name)))
         _set(self, "record_every", integer("sim.record_every", self.record_every, lo=0,
                                            what="control instants; 0 = metrics only"))
@@ -159,6 +176,12 @@ class SimConfig:
             raise ValueError(f"sim.select_tau = {self.select_tau!r} m (soft selection) needs "
                              f'sim.selection = "window" (the "strict" rule switches f_j on with a jump); '
                              f"got selection = {self.selection!r}; or set select_tau = 0")
+        if self.straight_through and self.select_tau <= 0:
+            raise ValueError("sim.straight_through = true needs the soft selection's temperature "
+                             "sim.select_tau > 0 (m) for its backward pass; got select_tau = 0")
+        if self.training and self.continuous:
+            raise ValueError("sim.training = true (the unfrozen training rollout) runs the sampled-data loop: "
+                             "set sim.continuous = false")
         lo, hi = CONTROL_PERIOD_RANGE
         if not lo <= self.control_period <= hi:
             raise ValueError(f"sim.control_period must lie in [{lo:g}, {hi:g}] s (1 Hz to 10 kHz), "
@@ -212,12 +235,14 @@ class SimConfig:
 
     @property
     def is_surrogate(self) -> bool:
-        """True if the differentiable surrogate is on (smooth_sig > 0 or select_tau > 0)."""
-        return self.smooth_sig > 0 or self.select_tau > 0
+        """True if the differentiable surrogate is on (smooth_sig > 0, select_tau > 0 or training)."""
+        return self.smooth_sig > 0 or self.select_tau > 0 or self.training or self.event_time
 
     def exact_law(self) -> "SimConfig":
-        """This config with the surrogate off (smooth_sig = select_tau = 0): the paper's law."""
-        return dataclasses.replace(self, smooth_sig=0.0, select_tau=0.0)
+        """This config with the surrogate off (smooth_sig = select_tau = 0, no training
+        mode, no straight-through selection): the paper's law."""
+        return dataclasses.replace(self, smooth_sig=0.0, select_tau=0.0, training=False, straight_through=False,
+                                   event_time=False)
 
     @property
     def padded_instants(self) -> int:

@@ -19,10 +19,10 @@ import jax.numpy as jnp
 
 from ._math import materialize, safe_div, safe_log, sig
 from ._types import Array, pytree_dataclass, static_field
-from .boundary import mu, project_rate
+from .boundary import bounds31, mu, project_rate
 from .camera import pq
 from .config import SimConfig
-from .obstacles import Lidar, activate, no_obstacle
+from .obstacles import TRAIN_GAP_MIN, Lidar, activate, no_obstacle
 from .params import Scenario
 
 AUX_KEYS = ("beta", "mu", "eta", "f", "sel", "h_hat", "vartheta_hat")
@@ -81,13 +81,40 @@ class FTState:
         return self.replace(**{k: beta[i] for i, k in enumerate(BETA_NAMES)})
 
 
-def error_transform(e, bL, bH):
+# Training mode (SimConfig.training): the barrier transform's distances to the boundaries are
+# continued linearly below this fraction of the tube's width (docs/design.md "Training mode").
+TRAIN_CLAMP = 1e-3
+
+
+def error_transform(e, bL, bH, clamp: float = 0.0):
     """Eq. (32) and its partials: eta = ln((e - bL)/(bH - e)),
     d eta/d e = 1/(e-bL) + 1/(bH-e), d eta/d bL = -1/(e-bL), d eta/d bH = -1/(bH-e)
-    (both boundary partials negative). Valid for bL < e < bH (else an event)."""
+    (both boundary partials negative). Valid for bL < e < bH (else an event).
+
+    ``clamp`` (static) > 0 is the training mode's total transform: each distance a =
+    e - bL, bH - e is continued below c = clamp * (bH - bL) by the tangent of ln,
+    ln c + (a - c) / c, whose slope 1/max(a, c) is the partial used (C1, finite everywhere)."""
     aL, aH = e - bL, bH - e
+    if clamp > 0.0:
+        c = jnp.maximum(clamp * (bH - bL), 1e-6)
+        lin = lambda a: jnp.where(a >= c, safe_log(jnp.maximum(a, c)), jnp.log(c) + (a - c) / c)
+        iL, iH = 1.0 / jnp.maximum(aL, c), 1.0 / jnp.maximum(aH, c)
+        return lin(aL) - lin(aH), iL + iH, -iL, -iH
     iL, iH = safe_div(1.0, aL), safe_div(1.0, aH)
     return safe_log(aL) - safe_log(aH), iL + iH, -iL, -iH
+
+
+# Training mode: h_hat and vartheta_hat are kept in these ranges (m, 1/s) and each beta in
+# its admissible interval (17), so that an Euler step of a diverging law cannot overflow.
+TRAIN_H_RANGE = (0.01, 10.0)
+TRAIN_VARTHETA_MAX = 50.0
+
+
+def _train_box(z: FTState, bd) -> FTState:
+    lower, upper = bounds31(bd)
+    b = [jnp.clip(x, -lower[i] - bd.epsilon, upper[i] + bd.epsilon) for i, x in enumerate(z.betas)]
+    return FTState.make(b, h_hat=jnp.clip(z.h_hat, *TRAIN_H_RANGE),
+                        vartheta_hat=jnp.clip(z.vartheta_hat, -TRAIN_VARTHETA_MAX, TRAIN_VARTHETA_MAX))
 
 
 @pytree_dataclass
@@ -133,13 +160,15 @@ class FTIBVSC:
         if obs.lidar is None or self.no_obstacles:
             act = no_obstacle(st.h_hat.dtype)
         else:
-            act = activate(obs.lidar, sc.robots.r_f, bd, gn.kappa_p, cfg.selection, cfg.select_tau)
+            act = activate(obs.lidar, sc.robots.r_f, bd, gn.kappa_p, cfg.selection, cfg.select_tau,
+                           floor=TRAIN_GAP_MIN if cfg.training else 0.0, straight_through=cfg.straight_through)
         mu_ = mu(beta, act, gn, bd)
         bdot = tuple(map(materialize, project_rate(beta, mu_, bd)))   # (17); read by xi and (17)
 
         e_m, e_n = obs.m - bd.m_d, obs.n - bd.n_d               # (11)
-        eta_m, dm, dmL, dmH = error_transform(e_m, beta[0], beta[1])
-        eta_n, dn, dnL, dnH = error_transform(e_n, beta[2], beta[3])
+        clamp = TRAIN_CLAMP if cfg.training else 0.0
+        eta_m, dm, dmL, dmH = error_transform(e_m, beta[0], beta[1], clamp)
+        eta_n, dn, dnL, dnH = error_transform(e_n, beta[2], beta[3], clamp)
         xi1 = dmL * bdot[0] + dmH * bdot[1]
         xi2 = dnL * bdot[2] + dnH * bdot[3]
 
@@ -186,6 +215,8 @@ class FTIBVSC:
         else:
             out = FTState.make([b + T * r for b, r in zip(beta, bdot)], h_hat=st.h_hat + T * hdot,
                                vartheta_hat=vh + T * vdot)
+            if cfg.training:   # the total law's internal state stays in its admissible box
+                out = _train_box(out, bd)
         aux = {"beta": st.beta, "mu": jnp.stack(mu_), "eta": jnp.stack([eta_m, eta_n]),
                "f": jnp.stack([act.f1, act.f2]), "sel": jnp.stack([act.idx1, act.idx2]),
                "h_hat": st.h_hat, "vartheta_hat": vh}

@@ -89,8 +89,13 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
 _KEYS = ("lam", "d", "r_jf", "lateral", "radius")     # the readings a selection picks
 
 
+# Training mode (SimConfig.training): d_j and r_j of the T_j terms are at least this (m),
+# so that a collision in an unfrozen rollout does not divide by zero.
+TRAIN_GAP_MIN = 0.02
+
+
 def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
-             tau: float = 0.0) -> Activation:
+             tau: float = 0.0, floor: float = 0.0, straight_through: bool = False) -> Activation:
     """Select O1 (left) and O2 (right) and evaluate (23)-(26) and the T_j terms.
 
     Rule "window": candidates on each side have a non-zero ramp,
@@ -100,14 +105,22 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
     ``tau`` (m, static): 0 is the paper's hard argmin above. ``tau > 0`` is the
     differentiable surrogate's soft selection (``soft_select``, DESIGN 8; window rule
     only): the selected readings and f_j are softmin-weighted averages over the side's
-    candidates, tending to the hard choice as tau -> 0.
+    candidates, tending to the hard choice as tau -> 0. ``straight_through`` (static, with
+    tau > 0): the values are the hard selection's and the derivatives the soft one's,
+    soft + stop_gradient(hard - soft). ``floor`` (m, static; training mode) > 0 floors
+    d_j and r_j in the T_j terms.
     """
     N = li.d.shape[-1]
     if tau > 0.0:
         order = soft_order(li.d, tau)
         f1, b1, idx1 = soft_select(li, True, bd.delta11, bd.delta12, tau, order)
         f2, b2, idx2 = soft_select(li, False, bd.delta21, bd.delta22, tau, order)
-        return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p)
+        soft = _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor)
+        if not straight_through:
+            return soft
+        hard = activate(li, r_f, bd, kappa_p, selection, 0.0, floor)
+        st = lambda s_, h_: s_ + jax.lax.stop_gradient(h_ - s_) if jnp.issubdtype(s_.dtype, jnp.inexact) else h_
+        return jax.tree_util.tree_map(st, soft, hard)
 
     def side(is_side, d1, d2):
         if selection == "window":
@@ -135,16 +148,16 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
 
     f1, b1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
     f2, b2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
-    return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p)
+    return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor)
 
 
-def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p):
+def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor=0.0):
     """(23)-(26) and T_j from each side's ramp f_j and selected readings b_j (dicts of _KEYS)."""
     # (23) r_j = r_jf - r_f; rho_1 = (C(P_f)+r_f) - (C(c1)-r_O1); rho_2 = (C(c2)+r_O2) - (C(P_f)-r_f).
     rho1 = r_f + b1["radius"] - b1["lateral"]
     rho2 = b2["lateral"] + b2["radius"] + r_f
-    T1 = _term(f1, kappa_p, rho1, b1["d"], b1["r_jf"] - r_f)
-    T2 = _term(f2, kappa_p, rho2, b2["d"], b2["r_jf"] - r_f)
+    T1 = _term(f1, kappa_p, rho1, b1["d"], b1["r_jf"] - r_f, floor)
+    T2 = _term(f2, kappa_p, rho2, b2["d"], b2["r_jf"] - r_f, floor)
     f12 = smooth_step(f1 - f2, 0.0, bd.delta_d) + smooth_step(f2 - f1, 0.0, bd.delta_d)
     m = materialize
     return Activation(f1=m(f1), f2=m(f2), f12=m(f12), T1=m(T1), T2=m(T2), rho1=rho1, rho2=rho2,
@@ -232,8 +245,11 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     return f, best, idx
 
 
-def _term(f, kappa_p, rho, d, r):
-    """f exp(kappa_p rho) / (d r), exactly 0 where f = 0 (double where)."""
+def _term(f, kappa_p, rho, d, r, floor=0.0):
+    """f exp(kappa_p rho) / (d r), exactly 0 where f = 0 (double where); d, r floored at
+    ``floor`` (static) when it is > 0."""
+    if floor > 0.0:
+        d, r = jnp.maximum(d, floor), jnp.maximum(r, floor)
     on = f != 0
     return jnp.where(on, f * jnp.exp(jnp.where(on, kappa_p * rho, 0.0)) * safe_div(1.0, d * r), 0.0)
 

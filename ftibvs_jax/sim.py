@@ -51,7 +51,7 @@ from .config import SimConfig
 from .controller import FTIBVSC, Observation
 from .kinematics import (Pose, leader_inputs, pose_from_array, pose_rate, pose_stage, rk4_combine, rk4_held,
                          rk4_leader)
-from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, PENALTY_CAP, PENALTY_SCALES, rms_error
+from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, MARGIN_SCALES, PENALTY_CAP, PENALTY_SCALES, rms_error
 from .obstacles import Lidar, lidar
 from .params import Scenario
 from .study.progress import instants_callback
@@ -64,6 +64,16 @@ STATUS_NAMES = ("ok", "behind", "fov", "boundary", "collision_leader", "collisio
 # beyond it means the sampled-data loop has diverged (status "control_range"). Actuator
 # limits (Robots.v_max, omega_max) clip commands inside it.
 CONTROL_RANGE = (1.0e3, 1.0e3)
+# Training mode (SimConfig.training, docs/design.md "Training mode"): the depth used by the
+# projection is at least TRAIN_DEPTH_MIN (m); the smooth penalties exp(-margin / scale) see
+# margins down to -TRAIN_PEN_FLOOR scales (e^5 = 148 times the penalty at the event), so a
+# failed scenario still has a slope towards safety but no single scenario's cost explodes.
+TRAIN_DEPTH_MIN = 0.1
+TRAIN_PEN_FLOOR = 5.0
+# Training mode: commands are clipped to |v_f| <= 20 m/s, |omega_f| <= 20 rad/s (the paper's
+# scenarios that stay ok peak at ~4 m/s, 0.8 rad/s; a diverging law asks for 1e3), so that the
+# unfrozen state after an event stays in the field instead of being thrown around.
+TRAIN_COMMAND_MAX = (20.0, 20.0)
 
 DEFAULT_CONTROLLER = FTIBVSC()
 
@@ -115,6 +125,10 @@ class Running:
     settle: Array
     final_error: Array
     n_ok: Array
+    # with SimConfig.event_time only (else None): where in its last period the margin of a
+    # failed scenario's event crossed 0, in (0, 1] (linear interpolation of that margin over
+    # its scale between the last ok instant and the event instant; 1 for another event)
+    event_frac: Array = None
 
     def rms_error(self, control_period: float):
         """[..., 2] RMS of (e_m, e_n) over the ok instants (px); nan with none (metrics.rms_error)."""
@@ -149,7 +163,9 @@ def _sense(st: SimState, sc: Scenario, cfg: SimConfig, key):
     L, F = st.leader, st.follower
     x_pf, y_pf = body_frame(L.x, L.y, F.x, F.y, F.c, F.s)
     x_pf, y_pf = materialize(x_pf), materialize(y_pf)
-    m, n = map(materialize, project(x_pf, y_pf, sc.robots.h, sc.camera))
+    # training mode: a feature behind the camera is projected from just in front of it
+    depth = jnp.maximum(x_pf, TRAIN_DEPTH_MIN) if cfg.training else x_pf
+    m, n = map(materialize, project(depth, y_pf, sc.robots.h, sc.camera))
     d_lf = jnp.sqrt((L.x - F.x) ** 2 + (L.y - F.y) ** 2)
     cos_lf = L.c * F.c + L.s * F.s
     sin_lf = L.s * F.c - L.c * F.s
@@ -308,14 +324,19 @@ def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=
         queue=jnp.zeros((cfg.delay, 2), dt), key=jnp.asarray(key, jnp.uint32))
 
 
-def init_running(dtype) -> dict:
+def init_running(dtype, event_time: bool = False) -> dict:
     """The scan's running-metric carry: separate [] / [2] arrays (a [B, 12] carry with a
-    short minor axis costs far more per step on CPU); ``to_running`` stacks them."""
+    short minor axis costs far more per step on CPU); ``to_running`` stacks them.
+    ``event_time`` (SimConfig.event_time) adds the worst normalised margin of the last
+    instant and the event's fraction of its period."""
     z = jnp.zeros((), dtype)
     run = {f"min_{k}": jnp.asarray(jnp.inf, dtype) for k in MIN_KEYS}
     run.update({k: z for k in INT_KEYS})
     run.update(peak_v=z, peak_w=z, settle_m=z, settle_n=z, final_m=z, final_n=z,
                n_ok=jnp.asarray(0, jnp.int32))
+    if event_time:
+        run.update({f"prev_{k}": jnp.asarray(PENALTY_CAP, dtype) for k in MIN_KEYS})
+        run["event_frac"] = jnp.ones((), dtype)
     return run
 
 
@@ -323,7 +344,28 @@ def to_running(run: dict) -> Running:
     st = lambda ks: jnp.stack([run[k] for k in ks], axis=-1)
     return Running(mins=st([f"min_{k}" for k in MIN_KEYS]), ints=st(INT_KEYS),
                    peaks=st(["peak_v", "peak_w"]), settle=st(["settle_m", "settle_n"]),
-                   final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"])
+                   final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"], event_frac=run.get("event_frac"))
+
+
+# the margin (MARGIN_NAMES index) whose crossing each event code is
+_EVENT_MARGIN = {FOV: 1, BOUNDARY: 0, COLLISION_LEADER: 2, COLLISION_OBSTACLE: 3, OCCLUSION: 4}
+
+
+def _event_fraction(run, margins, ev, fail, k):
+    """(event fraction, new previous margins): for a scenario failing at this instant by a
+    margin event, where in (t_{k-1}, t_k] that margin (over its MARGIN_SCALES scale) crossed
+    0, by linear interpolation; 1 for any other event."""
+    frac = jnp.ones((), margins[0].dtype)
+    prev = {}
+    for j, (name, m_, s_) in enumerate(zip(MIN_KEYS, margins, MARGIN_SCALES)):
+        x = jnp.where(jnp.isfinite(m_), m_, PENALTY_CAP * s_) / s_
+        mp = run[f"prev_{name}"]
+        codes = [c for c, i in _EVENT_MARGIN.items() if i == j]
+        crossed = fail & (ev == codes[0]) & (x <= 0) & (mp > 0) & (k > 0)
+        f = mp / jnp.where(crossed, mp - x, 1.0)
+        frac = jnp.where(crossed, jnp.clip(f, 1e-3, 1.0), frac)
+        prev[f"prev_{name}"] = x
+    return frac, prev
 
 
 def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref):
@@ -343,9 +385,12 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     obs, tr = _sense(st, sc, cfg, sub)
     margins = _margins(tr, _beta_of(st.ctrl), sc)
     active = st.k < cfg.n_control
-    alive = (st.status == OK) & active
+    # training mode: every active instant is integrated (an event is only recorded), and the
+    # total law is evaluated on the scenario's own observation
+    # (a scenario that went non-finite stays frozen: its status is then NONFINITE)
+    alive = active & (st.status != NONFINITE) if cfg.training else (st.status == OK) & active
     ev = _event(tr, margins)
-    bad = ~alive | (ev != 0)
+    bad = ~alive if cfg.training else ~alive | (ev != 0)
     obs_c = _materialize_floats(_where(bad, ref[0], obs))
     int_c = _where(bad, ref[1], st.ctrl)
     if cfg.continuous:   # new_int is the rate of the internal state at t_k (RK4 stage 1)
@@ -358,9 +403,13 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
     ev = jnp.where(ev != 0, ev, jnp.where(_all_finite((v, w, new_int)),
                                           jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
-    go = alive & (ev == 0)
-
     rb = sc.robots
+    if cfg.training:   # only a non-finite value stops the integration; commands clipped to the range
+        go = alive & _all_finite((v, w, new_int))
+        v = jnp.clip(v, -TRAIN_COMMAND_MAX[0], TRAIN_COMMAND_MAX[0])
+        w = jnp.clip(w, -TRAIN_COMMAND_MAX[1], TRAIN_COMMAND_MAX[1])
+    else:
+        go = alive & (ev == 0)
     # Failed or frozen scenarios integrate u = 0 (so nothing non-finite is ever computed).
     v = jnp.where(go, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
     w = jnp.where(go, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
@@ -390,8 +439,13 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     # The integrated state is checked too: the scenario ends as nonfinite at t_k and keeps
     # its last finite state, instead of carrying inf/nan into the next instant.
     ev = jnp.where(go & ~_all_finite(newF), NONFINITE, ev)   # (the leader's does not depend on u)
-    fail = alive & (ev != 0)
-    go = alive & (ev == 0)
+    if cfg.training:   # the first event is recorded; the state goes on while it is finite
+        go = go & _all_finite(newF)
+        fail = alive & (((st.status == OK) & (ev != 0)) | ~go)
+        ev = jnp.where(go, ev, NONFINITE)
+    else:
+        fail = alive & (ev != 0)
+        go = alive & (ev == 0)
 
     status = jnp.where(fail, ev, st.status)
     new = SimState(
@@ -400,6 +454,11 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
         event_time=jnp.where(fail, t_k, st.event_time),
         v_prev=jnp.where(go, va, st.v_prev), w_prev=jnp.where(go, wa, st.w_prev), queue=jnp.where(go, queue, st.queue),
         key=new_key)
+    if cfg.training:
+        # values go on after the first event, derivatives do not: the unfrozen law past an
+        # event is unstable (its gradient grows ~1e25 in 0.1 s, docs/design.md "Training
+        # mode"), so the state after the event and what is accumulated from it are constants
+        new = _where(status == OK, new, jax.lax.stop_gradient(new))
 
     # Running metrics over ok instants (the record of an event instant is excluded).
     # Mask with where, not "* g": at an event instant e or a margin may be huge or
@@ -413,7 +472,13 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     incr = {"ise_m": am * am, "ise_n": an * an, "iae_m": am, "iae_n": an, "itae_m": t_k * am,
             "itae_n": t_k * an, "effort": gz(va * va + wa * wa), "rate": gz(dv * dv + dw * dw)}
     for key, m_, s_ in zip(("pen_boundary", "pen_fov", "pen_leader", "pen_obstacle"), (mb, mf, ml, mo), PENALTY_SCALES):
-        incr[key] = gz(jnp.exp(-jnp.minimum(jnp.where(go, m_, PENALTY_CAP * s_), PENALTY_CAP * s_) / s_))
+        m_ = jnp.minimum(jnp.where(go, m_, PENALTY_CAP * s_), PENALTY_CAP * s_)
+        if cfg.training:
+            m_ = jnp.maximum(m_, -TRAIN_PEN_FLOOR * s_)
+        incr[key] = gz(jnp.exp(-m_ / s_))
+    if cfg.training:
+        pre = (st.status == OK) & (ev == 0)
+        incr = {k: jnp.where(pre, v, jax.lax.stop_gradient(v)) for k, v in incr.items()}
     new_run = {k: run[k] + T * v for k, v in incr.items()}
     for key, m_ in zip(MIN_KEYS, margins):
         new_run[f"min_{key}"] = jnp.where(go, jnp.minimum(run[f"min_{key}"], m_), run[f"min_{key}"])
@@ -424,6 +489,12 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     new_run["final_m"] = jnp.where(go, e_m, run["final_m"])
     new_run["final_n"] = jnp.where(go, e_n, run["final_n"])
     new_run["n_ok"] = run["n_ok"] + go.astype(jnp.int32)
+    if cfg.event_time:
+        # the zero crossing of the event's margin between t_{k-1} (> 0) and t_k (<= 0):
+        # t_{k-1} + frac T_c, a differentiable event time (docs/design.md §8)
+        frac, prev = _event_fraction(run, margins, ev, fail, st.k)
+        new_run["event_frac"] = jnp.where(fail, frac, run["event_frac"])
+        new_run.update({k_: jnp.where(go, v_, run[k_]) for k_, v_ in prev.items()})
     run = new_run
     e = jnp.stack([e_m, e_n])
 
@@ -525,5 +596,5 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     if cfg.checkpoint:
         block = jax.checkpoint(block)
     xs = jnp.arange(n_blocks) if cfg.progress else None     # the default program is unchanged
-    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), xs, length=n_blocks)
+    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype, cfg.event_time)), xs, length=n_blocks)
     return st, to_running(run), recs

@@ -208,9 +208,16 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
               f"{', '.join('`' + p.name + '`' for p in scen)} (`ftibvs simulate {scen[0].name} --out DIR`, or "
               f"`ftibvs compare SCENARIO --gains tuned.json --out DIR`).\n")
     gc = res["cost"]
+    fixed = float(config.optimizer()["cost_ratio"])
     md.append(f"\nA gradient step is counted as {gc['ratio']:.2f} rollouts per scenario "
-              f"(measured wall time of a training step {gc['grad_s']:.3f} s / forward {gc['forward_s']:.3f} s "
-              f"on B = {prob.train.n}).\n")
+              + (f"(fixed by optimizer.cost_ratio; measured here: " if fixed > 0 else "(measured: ")
+              + f"wall time of a training step {gc['grad_s']:.3f} s / forward {gc['forward_s']:.3f} s "
+              f"= {gc['measured_ratio']:.2f} on B = {prob.train.n}).\n")
+    md.append(f"\n**How the gradient gains were found.** Estimator: {res['estimator']}. Law of the gradient's "
+              f"rollouts: {res['surrogate']}"
+              + (" (training mode: unfrozen rollouts, total law, smooth failure term)"
+                 if "training = True" in res["surrogate"] else "")
+              + ". Every reported loss, failure and the best iterate are the exact law's.\n")
     md.append(format_compare(cmp))
     md.append(format_tables(tables))
     atomic_write(out / "results.md", "\n".join(md))
@@ -230,7 +237,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
                                  "through batched rollouts, with a CMA-ES baseline and an evaluation.")
     add_version(ap)
-    ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety)")
+    ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety, obstacles_soft, "
+                    "obstacles_segment, obstacles_surrogate)")
     ap.add_argument("--out", required=True, help="output folder (resumes a killed run of the same config)")
     ap.add_argument("--iters", type=int, default=None, help="override optimizer.iters")
     ap.add_argument("--duration", type=float, default=None, help="override the training (and held-out) horizon "

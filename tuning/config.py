@@ -12,14 +12,17 @@ from pathlib import Path
 import ftibvs_jax as fj
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 
+from .estimators import ESTIMATORS, MIXES, ZO_LAWS, Estimator
 from .objective import GRAD_MODES, make_weights
 from .params import make_spec
 
 TOP_KEYS = {"name", "description", "params", "objective", "train", "heldout", "paper",
-            "optimizer", "cmaes", "surrogate", "continuation"}
+            "optimizer", "cmaes", "surrogate", "continuation", "gradient"}
 PARAM_KEYS = {"tune", "transform", "bounds"}
 OPT_KEYS = {"name", "lr", "schedule", "clip", "iters", "grad_mode", "checkpoint_every",
-            "warmup", "decay", "weight_decay", "momentum", "progress"}
+            "warmup", "decay", "weight_decay", "momentum", "progress", "cost_ratio"}
+GRADIENT_KEYS = {"estimator", "clip_factor", "groups", "zo_directions", "zo_sigma", "zo_law", "mix", "bias_k",
+                 "fd_scenarios", "fd_step", "seed"}
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "lion", "adabelief")
 SCHEDULES = ("constant", "cosine", "warmup_cosine", "exponential")
 CMA_KEYS = {"enabled", "sigma0", "popsize", "budget_factor", "seed", "max_generations"}
@@ -45,9 +48,22 @@ class TuneConfig:
     def optimizer(self) -> dict:
         d = {"name": "adam", "lr": 0.05, "schedule": "cosine", "clip": 1.0, "iters": 40,
              "grad_mode": "reverse", "checkpoint_every": 1, "warmup": 0, "decay": 0.1,
-             "weight_decay": 1e-4, "momentum": 0.9, "progress": True}
+             "weight_decay": 1e-4, "momentum": 0.9, "progress": True, "cost_ratio": 0.0}
         d.update(self.section("optimizer"))
         return d
+
+    def gradient(self) -> dict:
+        """The [gradient] table with its defaults (tuning.estimators.Estimator, plus seed:
+        the seed of the zeroth-order directions)."""
+        d = {f.name: f.default for f in dataclasses.fields(Estimator)} | {"seed": 0}
+        d["estimator"] = d.pop("name")
+        d.update(self.section("gradient"))
+        return d
+
+    def estimator(self) -> Estimator:
+        d = self.gradient()
+        d.pop("seed")
+        return Estimator(name=d.pop("estimator"), **d)
 
     def continuation(self, exact=None):
         """The surrogate schedule of [surrogate] / [continuation] (tuning.continuation)."""
@@ -143,6 +159,9 @@ def _check(raw: dict, source) -> TuneConfig:
     check_number("optimizer.warmup", o["warmup"], lo=0, integer=True)
     for k in ("iters", "checkpoint_every"):
         check_number(f"optimizer.{k}", o[k], lo=1, integer=True)
+    check_number("optimizer.cost_ratio", o["cost_ratio"], lo=0.0,
+                 note=" (rollouts a gradient step is counted as; 0 = the measured wall-time ratio)")
+    _check_gradient(cfg)
     if not isinstance(o["progress"], bool):
         raise ValueError(f"optimizer.progress must be true or false, got {o['progress']!r}")
     c = cfg.cmaes()
@@ -170,6 +189,21 @@ def _check(raw: dict, source) -> TuneConfig:
     pr = raw["params"]
     make_spec(pr.get("tune"), sc.gains, pr.get("transform", "log"), pr.get("bounds"))
     return cfg
+
+
+def _check_gradient(cfg: TuneConfig):
+    g = cfg.gradient()
+    check_keys("[gradient]", g, GRADIENT_KEYS)
+    for k, allowed in (("estimator", ESTIMATORS), ("mix", MIXES), ("zo_law", ZO_LAWS)):
+        if g[k] not in allowed:
+            raise ValueError(f"gradient.{k} must be one of {allowed}, got {g[k]!r}")
+    for k in ("clip_factor", "zo_sigma", "bias_k", "fd_step"):
+        check_number(f"gradient.{k}", g[k], lo=0.0, strict=True)
+    check_number("gradient.groups", g["groups"], lo=1, hi=1024, integer=True)
+    check_number("gradient.zo_directions", g["zo_directions"], lo=0, hi=1024, integer=True,
+                 note=" (antithetic pairs per step; 0 = first order only)")
+    check_number("gradient.fd_scenarios", g["fd_scenarios"], lo=0, hi=1024, integer=True)
+    check_number("gradient.seed", g["seed"], lo=0, hi=2**32 - 1, integer=True)
 
 
 def _base_scenario(cfg: TuneConfig):

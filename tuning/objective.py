@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.metrics import INT_KEYS
+from ftibvs_jax.metrics import INT_KEYS, PENALTY_NAMES
 
 from .params import ParamSpec
 
@@ -68,6 +68,26 @@ def make_weights(d: dict | None, normalise: bool = True) -> Weights:
 
 DEFAULT_CONTROLLER = fj.FTIBVSC()
 
+# Training mode's failure term (docs/tuning.md "Training mode"): a softplus hinge of the soft
+# margin m (normalised units) below HINGE_M0, with width HINGE_T: ~0 for a safe run (m ~ 1),
+# ~ -m for a failed one, so w_fail pays in proportion to how far the run went past its limits.
+HINGE_M0, HINGE_T = 0.5, 0.25
+
+
+def soft_margin(run, control_period):
+    """[...] smooth minimum over time and over the four penalised margins of the normalised
+    margins: -log(sum_k pen_k / T_ok), pen_k = int exp(-margin_k / scale_k) dt (the running
+    penalties of ``sim``; T_ok the integrated time). <= the worst margin + log 4 and >= it
+    minus log(T_ok / dip length); the unfrozen rollout's (training mode) sees every instant."""
+    T_ok = jnp.maximum(run.n_ok, 1).astype(run.ints.dtype) * control_period
+    pens = sum(run.ints[..., INT_KEYS.index(k)] for k in PENALTY_NAMES)
+    return -jnp.log(jnp.maximum(pens, 1e-300) / T_ok)
+
+
+def fail_hinge(m):
+    """HINGE_T softplus((HINGE_M0 - m) / HINGE_T): the training mode's smooth failure term."""
+    return HINGE_T * jax.nn.softplus((HINGE_M0 - m) / HINGE_T)
+
 
 @dataclasses.dataclass(frozen=True)
 class Objective:
@@ -94,14 +114,31 @@ class Objective:
         return st, run
 
     def costs(self, run, scales):
-        """Per-scenario costs c_i [B] and their terms from the Running metrics (see module doc)."""
+        """Per-scenario costs c_i [...] and their terms [..., len(INT_KEYS)] from the Running
+        metrics (see module doc); in training mode (``SimConfig.training``) the failure term
+        is ``fail_hinge`` of the soft margin instead of the unfinished fraction."""
         K = self.cfg.n_control
         n_ok = run.n_ok.astype(run.ints.dtype)
         extrap = jax.lax.stop_gradient(K / jnp.maximum(n_ok, 1.0))
         w = jnp.asarray(self.weights.values, run.ints.dtype)
-        terms = w * run.ints * extrap[:, None] / scales
-        unfinished = 1.0 - n_ok / K
-        return jnp.sum(terms, axis=1) + self.weights.fail * unfinished, terms
+        terms = w * run.ints * extrap[..., None] / scales
+        if self.cfg.training:
+            fail = fail_hinge(soft_margin(run, self.cfg.control_period))
+        elif self.cfg.event_time:     # n_ok - 1 + frac: the event's time in control periods
+            fail = 1.0 - jnp.where(n_ok < K, jnp.maximum(n_ok - 1.0 + run.event_frac, 0.0), n_ok) / K
+        else:
+            fail = 1.0 - n_ok / K
+        return jnp.sum(terms, axis=-1) + self.weights.fail * fail, terms
+
+    def scenario_cost(self, theta, base_gains, sc, scales, key, controller=DEFAULT_CONTROLLER):
+        """(c_i, info_i) of ONE scenario ``sc`` (unbatched) with the gains of theta: the
+        per-scenario form of ``loss`` (vmap it for per-scenario gradients)."""
+        g = self.spec.gains_of(theta, base_gains)
+        cfg = self.cfg
+        st, run, _ = fj.rollout(sc.replace(gains=g), cfg, controller, key if cfg.noise else None)
+        c, terms = self.costs(run, scales)
+        return c, {"cost": c, "status": st.status, "n_ok": run.n_ok, "event_time": st.event_time,
+                   "soft_margin": soft_margin(run, cfg.control_period)}
 
     def loss(self, theta, base_gains, batch, scales, keys, controller=DEFAULT_CONTROLLER):
         """(mean cost, info) with info = per-scenario cost, status, n_ok, ints, mins."""

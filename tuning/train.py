@@ -12,6 +12,7 @@ import functools
 import io
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -23,7 +24,8 @@ import optax
 from ftibvs_jax.study import Progress, atomic_write, claim_folder, cost_ratio
 
 from .config import TuneConfig, load_config
-from .objective import Objective, loss_fn, value_and_grad
+from .estimators import HEALTH_KEYS, Estimator, step_gradient
+from .objective import Objective, loss_fn
 from .problem import Problem, build_problem
 
 CKPT_FILE = "checkpoint.npz"
@@ -60,33 +62,64 @@ def _opt_key(o: dict) -> tuple:
 
 
 @functools.lru_cache(maxsize=16)
-def _step_fn(obj: Objective, okey: tuple):
+def _step_fn(obj: Objective, okey: tuple, est: Estimator = Estimator(), obj_exact: Objective | None = None):
+    """jit(step)(theta, opt_state, key, base_gains, batch, scales, keys, controller) ->
+    (theta', opt_state', loss, |g|, finite, (n_fail, n_nonfinite), health): one optimiser
+    step on the gradient estimate of ``est`` (tuning.estimators) of ``obj``'s law, with
+    ``obj_exact`` the law of the zeroth-order term (default: ``obj``'s)."""
     o = dict(okey)
     tx, _ = make_optimizer(o)
-    vg = value_and_grad(obj, o["grad_mode"])
+    sg = step_gradient(obj, obj_exact or obj, est, o["grad_mode"])
     spec = obj.spec
 
-    def step(theta, opt_state, base_gains, batch, scales, keys, controller):
-        (loss, info), g = vg(theta, base_gains, batch, scales, keys, controller)
+    def step(theta, opt_state, key, base_gains, batch, scales, keys, controller):
+        loss, info, g, health = sg(theta, key, base_gains, batch, scales, keys, controller)
         finite = jnp.all(jnp.isfinite(g))
         # a non-finite gradient is logged (column grad_finite) and that update skipped
         g = jnp.where(finite, g, 0.0)
         gnorm = jnp.sqrt(jnp.sum(g * g))
         upd, new_state = tx.update(g, opt_state, theta)
         new_theta = spec.project(optax.apply_updates(theta, upd))
-        return new_theta, new_state, loss, gnorm, finite, (info["n_fail"], jnp.sum(info["nonfinite"]))
+        n_fail = jnp.sum(info["status"] != 0)
+        return new_theta, new_state, loss, gnorm, finite, (n_fail, jnp.sum(~jnp.isfinite(info["cost"]))), health
 
     return jax.jit(step), tx
 
 
-def grad_cost_ratio(prob: Problem, step, theta, opt_state, repeat: int = 5) -> dict:
-    """How many rollouts one training step (forward + backward + update) is counted as:
-    ``ftibvs_jax.study.cost_ratio`` of the step against one exact-law forward on the
-    training batch (the best of ``repeat`` timings of each: the machine is shared)."""
+def gradient_warning(health: dict, gnorm: float) -> str | None:
+    """One line saying what is wrong with a step's gradient and what to try, or None.
+
+    Exploding: the largest per-scenario norm is > 1e3 x the median, or the estimate is
+    > 1e6; inconsistent: the directional finite difference disagrees (fd_rel > 0.5); masked:
+    some scenarios' gradients were not finite."""
+    msgs = []
+    g_med, g_max, fd = health["g_med"], health["g_max"], health["fd_rel"]
+    if (g_med > 0 and g_max > 1e3 * g_med) or gnorm > 1e6 or not math.isfinite(gnorm):
+        msgs.append(f"exploding gradient (|g_i| max {g_max:.3g} vs median {g_med:.3g}, |g| {gnorm:.3g})")
+    if math.isfinite(fd) and fd > 0.5:
+        msgs.append(f"gradient disagrees with a finite difference (rel. {fd:.2f})")
+    if health["n_masked"] > 0:
+        msgs.append(f"{int(health['n_masked'])} scenario gradient(s) not finite, masked")
+    if not msgs:
+        return None
+    return ("warning: " + "; ".join(msgs) + ": try [gradient] estimator = \"clip\", a shorter horizon "
+            "(--duration), the training mode ([surrogate] training = true) or optimizer.grad_mode = \"forward\"")
+
+
+def grad_cost_ratio(prob: Problem, step, theta, opt_state, repeat: int = 5, fixed: float = 0.0) -> dict:
+    """How many rollouts one training step (forward + backward + update, and the estimator's
+    extra forwards) is counted as: ``ftibvs_jax.study.cost_ratio`` of the step against one
+    exact-law forward on the training batch (the best of ``repeat`` timings of each: the
+    machine is shared). ``fixed`` > 0 (optimizer.cost_ratio) is counted instead, so that the
+    same config and seeds give the same CMA-ES budget; the measured ratio is still reported."""
     th = jnp.asarray(theta)
     args = prob.args("train")
     f = loss_fn(prob.obj)
-    return cost_ratio(lambda: step(th, opt_state, *args), lambda: f(th, *args), repeat)
+    key = jax.random.key_data(jax.random.PRNGKey(0))
+    c = cost_ratio(lambda: step(th, opt_state, key, *args), lambda: f(th, *args), repeat)
+    if fixed > 0:
+        c["ratio"] = float(fixed)
+    return c
 
 
 # --------------------------------------------------------------------------------------
@@ -119,7 +152,7 @@ def _log_header(names, cont=None):
         ["loss_surrogate", "stage"] + [f"s:{k}" for k, _, _ in cont.anneal]
     return ["iter", "loss", "grad_norm", "grad_finite", "n_fail", "fail_rate", "n_nonfinite_metrics", "lr",
             "rollouts", "wall_s"] + \
-        [f"p:{n}" for n in names] + extra
+        [f"p:{n}" for n in names] + extra + [f"h:{k}" for k in HEALTH_KEYS] + ["grad_warning"]
 
 
 def _truncate_log(path: Path, upto: int, header):
@@ -136,12 +169,20 @@ def _truncate_log(path: Path, upto: int, header):
     atomic_write(path, buf.getvalue())
 
 
+def _float(x: str) -> float:
+    try:
+        return float(x)
+    except ValueError:    # a text column (grad_warning): nan
+        return math.nan
+
+
 def read_log(path) -> dict:
-    """The CSV log as {column: float64 array}."""
+    """The CSV log as {column: float64 array} (a text column, grad_warning, reads as nan;
+    ``csv`` gives its text)."""
     with open(path, newline="") as fh:
         r = csv.reader(fh)
         header = next(r)
-        rows = [list(map(float, row)) for row in r if row]
+        rows = [list(map(_float, row)) for row in r if row]
     a = np.array(rows, np.float64).reshape(-1, len(header))
     return {h: a[:, j] for j, h in enumerate(header)}
 
@@ -176,7 +217,9 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     cont = config.continuation(obj.cfg)
     okey = _opt_key(o)
     stage_obj = lambda s: dataclasses.replace(obj, cfg=cont.config(obj.cfg, s)) if cont.enabled else obj
-    step, tx = _step_fn(stage_obj(0), okey)
+    est = config.estimator()
+    step, tx = _step_fn(stage_obj(0), okey, est, obj)
+    zo_key = jax.random.PRNGKey(int(config.gradient()["seed"]))
     exact_f = loss_fn(obj)
     n_sched = o["iters"]
     _, sched = make_optimizer(o)
@@ -202,10 +245,13 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
         wall0 = float(ck["wall_s"])
         n_sched = int(ck["cont_iters"]) if "cont_iters" in ck else n_sched
     else:
-        cost = grad_cost_ratio(prob, step, theta, opt_state)
+        cost = grad_cost_ratio(prob, step, theta, opt_state, fixed=float(o["cost_ratio"]))
     _truncate_log(out / LOG_FILE, start, header)
     B = prob.train.n
-    per_iter = cost["ratio"] * B + (B if cont.enabled else 0)   # + the exact re-simulation
+    # + the exact re-simulation; with a fixed ratio (which counts the gradient pass alone)
+    # + the estimator's zeroth-order and finite-difference forwards (a measured ratio timed them)
+    fixed = float(o["cost_ratio"]) > 0
+    per_iter = cost["ratio"] * B + (B if cont.enabled else 0) + (est.extra_rollouts(B) if fixed else 0)
     bar = Progress(o["iters"], "ftibvs-tune grad", "iterations", done=start, enabled=show)
     t_start = time.perf_counter()
     it = start
@@ -215,10 +261,13 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
         for it in range(start, o["iters"]):
             stage = cont.stage_of(it, n_sched)
             if cont.enabled:
-                step, _ = _step_fn(stage_obj(stage), okey)     # one compile per stage
-            new_theta, opt_state, loss, gnorm, finite, nfail = step(theta, opt_state, *args)
+                step, _ = _step_fn(stage_obj(stage), okey, est, obj)     # one compile per stage
+            key = jax.random.key_data(jax.random.fold_in(zo_key, it))    # a pure function of it: resumable
+            new_theta, opt_state, loss, gnorm, finite, nfail, health = step(theta, opt_state, key, *args)
             nfail, n_nonfinite = int(nfail[0]), int(nfail[1])
             loss, gnorm = float(loss), float(gnorm)
+            health = {k: float(v) for k, v in health.items()}
+            warn = gradient_warning(health, gnorm)
             extra = []
             if cont.enabled:                                    # the exact law decides what counts
                 le, info_e = exact_f(theta, *args)
@@ -231,10 +280,14 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
             vals = spec.values(theta)
             wall = wall0 + time.perf_counter() - t_start
             w.writerow([it, f"{loss:.10g}", f"{gnorm:.6g}", int(bool(finite)), nfail, f"{nfail / B:.6g}", n_nonfinite,
-                        f"{float(sched(it)):.6g}", f"{rollouts:.1f}", f"{wall:.3f}"] + [f"{vals[n]:.10g}" for n in spec.names] + extra)
+                        f"{float(sched(it)):.6g}", f"{rollouts:.1f}", f"{wall:.3f}"] + [f"{vals[n]:.10g}" for n in spec.names] + extra
+                       + [f"{health[k]:.6g}" for k in HEALTH_KEYS] + [warn or ""])
             fh.flush()
             theta = new_theta
-            bar.update(1, f"loss {loss:.5g} best {best_loss:.5g} |g| {gnorm:.3g} fail {nfail}/{B}")
+            bar.update(1, f"loss {loss:.5g} best {best_loss:.5g} |g| {gnorm:.3g} fail {nfail}/{B}"
+                       + (" [gradient warning: see log.csv]" if warn else ""))
+            if warn and show:
+                print(f"ftibvs-tune: iteration {it}: {warn}", file=sys.stderr, flush=True)
             done_here += 1
             last = it + 1 == o["iters"]
             if (it + 1) % o["checkpoint_every"] == 0 or last or (stop_after and done_here >= stop_after):
@@ -255,10 +308,11 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     res = {"finished": finished, "best_theta": np.asarray(best_theta), "best_loss": best_loss,
            "best_gains": spec.values(best_theta), "initial_gains": spec.values(prob.theta0),
            "rollouts": rollouts + (B if finished else 0), "rollouts_per_iter": per_iter, "cost": cost,
-           "history": hist, "problem": prob, "surrogate": cont.describe()}
+           "history": hist, "problem": prob, "surrogate": cont.describe(), "estimator": est.describe()}
     if finished:
         atomic_write(out / "tuned.json", json.dumps({
             "name": config.name, "best_loss": best_loss, "initial_loss": float(hist["loss"][0]) if len(hist["loss"]) else None,
             "gains": res["best_gains"], "initial_gains": res["initial_gains"], "theta": np.asarray(best_theta).tolist(),
-            "rollouts": res["rollouts"], "grad_cost": cost, "surrogate": cont.describe(), "scales": np.asarray(prob.scales).tolist()}, indent=1))
+            "rollouts": res["rollouts"], "grad_cost": cost, "surrogate": cont.describe(),
+            "estimator": est.describe(), "scales": np.asarray(prob.scales).tolist()}, indent=1))
     return res

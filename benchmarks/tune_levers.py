@@ -54,6 +54,11 @@ LEVERS = {
     "event+clip": ({"event_time": True}, {"estimator": "clip"}, {}),
     "event+soft+clip": ({"event_time": True, **SOFT}, {"estimator": "clip"}, {}),
     "event+soft+alpha": ({"event_time": True, **SOFT}, {"estimator": "clip", "zo_directions": 4}, {}),
+    "clip-lr0.3": (SOFT, {"estimator": "clip"}, {"lr": 0.3}),
+    "zo-lr0.3": (EXACT_SURROGATE, {"zo_directions": 4, "mix": "zo"}, {"lr": 0.3}),
+    "alpha-soft-lr0.3": (SOFT, {"estimator": "clip", "zo_directions": 4}, {"lr": 0.3}),
+    "exact-clip-lr0.3": (EXACT_SURROGATE, {"estimator": "clip"}, {"lr": 0.3}),
+    "baseline-lr0.3": (SOFT, {}, {"lr": 0.3}),
     "st+train+clip": ({"training": True, **SOFT, "straight_through": True}, {"estimator": "clip"}, {}),
 }
 

@@ -4,7 +4,6 @@ output settings); every key is checked eagerly (ValueError naming it)."""
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +11,12 @@ import jax
 import numpy as np
 
 import ftibvs_jax as fj
+from ftibvs_jax.checks import number
+from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
-from sweeps import broadcast_number, parse_path
+from sweeps.sampling import broadcast_number, parse_path
+
+from .space import feasibility
 
 # Leaves the search may vary (traced scenario leaves the rollout is differentiable in;
 # leader.t is allowed but its gradient is zero: the schedule is piecewise constant).
@@ -80,7 +83,7 @@ class FalsifyProblem:
     ratio: float              # 0 = measure
     figures: bool
     max_saved: int
-    continuation: Any = None  # tuning.continuation.Continuation of [surrogate] / [continuation], or None
+    continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation], or None
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
@@ -114,13 +117,8 @@ def _table(d, where, defaults):
 
 
 def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-            or (integer and int(v) != v):
-        raise ValueError(f"{where} must be a finite {'integer' if integer else 'number'}, got {v!r}")
-    if lo is not None and (v < lo or (strict_lo and v <= lo)):
-        raise ValueError(f"{where} must be {'>' if strict_lo else '>='} {lo}, got {v!r}")
-    if hi is not None and v > hi:
-        raise ValueError(f"{where} must be <= {hi}, got {v!r}")
+    """``checks.number`` as an int (``integer``) or a float."""
+    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo)
     return int(v) if integer else float(v)
 
 
@@ -214,8 +212,7 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
     sep = a["separation"]
     cont = None
-    if "surrogate" in d or "continuation" in d:    # tuning.continuation: replaces search.smooth_sig
-        from tuning.continuation import make_continuation
+    if "surrogate" in d or "continuation" in d:    # ftibvs_jax.continuation: replaces search.smooth_sig
         if "smooth_sig" in (d.get("search") or {}):
             raise ValueError("search.smooth_sig and [surrogate] both set the search's surrogate: "
                              "give smooth_sig in [surrogate] only")
@@ -240,6 +237,5 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "
                          f"forward and a backward pass), got {prob.ratio}")
-    from .space import feasibility
     feasibility(prob)
     return prob

@@ -22,7 +22,7 @@ smooth penalties; occlusion as the obstacles) and soft-minned across with temper
       starts toward short dips; hence "hard" is the default.
 A frozen (failed) rollout keeps a finite J and finite gradients (DESIGN 4, 7).
 The search rollouts use the smoothing ``smooth_sig`` > 0 (DESIGN 7), or the surrogate of a
-``[surrogate]`` table annealed over the steps by ``[continuation]`` (tuning.continuation:
+``[surrogate]`` table annealed over the steps by ``[continuation]`` (ftibvs_jax.continuation:
 step k runs stage ``stage_of(k, steps)``); every iterate is then re-simulated with the
 exact law (the base scenario's SimConfig, smooth_sig = 0) and only exact failures and exact
 margins count. A start

@@ -1,5 +1,7 @@
 """The search space of a falsification problem: the box <-> unconstrained z, points ->
-scenarios, and the exact Assumptions 1-3 every candidate keeps (vectorised NumPy)."""
+scenarios, and the exact Assumptions 1-3 every candidate keeps (vectorised NumPy).
+``prob`` is a ``config.FalsifyProblem`` and ``layout`` its ``config.Layout`` (config imports
+this module, not the other way round)."""
 from __future__ import annotations
 
 import jax
@@ -7,10 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.study import assumption1, leader_path
-from sweeps import broadcast_scenario, build_scenario
+from ftibvs_jax.assumption1 import assumption1, leader_path
+from sweeps.sampling import broadcast_scenario, build_scenario
 
-from .config import FalsifyProblem, Layout
 
 # --------------------------------------------------------------------------------------
 # parameters <-> scenarios
@@ -26,7 +27,7 @@ def from_box(x, low, high):
     return np.log(u) - np.log1p(-u)
 
 
-def scenario_of(x, base, layout: Layout):
+def scenario_of(x, base, layout):
     """ONE Scenario with the searched elements set from x [D] (traceable; vmap outside)."""
     tables = {}
     for table, leaf, shape, flat, off in layout.entries:
@@ -38,7 +39,7 @@ def scenario_of(x, base, layout: Layout):
     return base.replace(**tables)
 
 
-def leaves_of(X: np.ndarray, base, layout: Layout) -> dict:
+def leaves_of(X: np.ndarray, base, layout) -> dict:
     """NumPy {(table, leaf): [B, ...]} of B scenarios with the elements from X [B, D]."""
     B = X.shape[0]
     L = broadcast_scenario(base, B)
@@ -49,7 +50,7 @@ def leaves_of(X: np.ndarray, base, layout: Layout) -> dict:
     return L
 
 
-def unbatched_scenario(x: np.ndarray, base, layout: Layout):
+def unbatched_scenario(x: np.ndarray, base, layout):
     L = leaves_of(np.asarray(x, np.float64)[None], base, layout)
     sc = build_scenario(L)
     return jax.tree_util.tree_map(lambda v: np.asarray(v)[0], sc)
@@ -58,10 +59,10 @@ def unbatched_scenario(x: np.ndarray, base, layout: Layout):
 # --------------------------------------------------------------------------------------
 # Assumptions 1-3 (exact, vectorised NumPy)
 # --------------------------------------------------------------------------------------
-def check(prob: FalsifyProblem, X: np.ndarray) -> np.ndarray:
+def check(prob, X: np.ndarray) -> np.ndarray:
     """Reason strings [B] ("" = valid) for the points X [B, D]: the core's Assumption-3 and
     parameter checks at t = 0 (``fj.check_batch``), then Assumption 1 along the leader's
-    path (``ftibvs_jax.study.assumption1``, the sweeps' check and reason codes)."""
+    path (``ftibvs_jax.assumption1``, the sweeps' check and reason codes)."""
     X = np.atleast_2d(np.asarray(X, np.float64))
     L = leaves_of(X, prob.base, prob.layout)
     # pad to a bucket size: the core check runs eager vmapped JAX, compiled per shape
@@ -78,7 +79,7 @@ def check(prob: FalsifyProblem, X: np.ndarray) -> np.ndarray:
     return np.where(why == "", a1, why)
 
 
-def sample_valid(prob: FalsifyProblem, n: int, rng: np.random.Generator, max_rounds: int = 50) -> np.ndarray:
+def sample_valid(prob, n: int, rng: np.random.Generator, max_rounds: int = 50) -> np.ndarray:
     """n points uniform in the box that satisfy Assumptions 1-3 (rejection sampling)."""
     lo, hi = prob.low, prob.high
     out, tried, reasons = [], 0, {}
@@ -109,7 +110,7 @@ def _infeasible(prob, tried, reasons):
                      f"impossible. Rejections: {_top(reasons)}")
 
 
-def feasibility(prob: FalsifyProblem, n: int = 512) -> float:
+def feasibility(prob, n: int = 512) -> float:
     """Fraction of n uniform box samples satisfying Assumptions 1-3; ValueError if none."""
     rng = np.random.default_rng(prob.seed + 7919)
     X = prob.low + (prob.high - prob.low) * rng.random((n, prob.layout.dim))

@@ -11,7 +11,7 @@ scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``ro
 ``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
 DataFrame; pandas is optional). Matplotlib (``plotting``, ``animate``) is never imported here.
 """
-__version__ = "0.1.0"      # first: the study toolbox reads it (provenance, --version)
+from ._version import __version__
 
 from . import baselines, io, metrics, study
 from .config import SimConfig

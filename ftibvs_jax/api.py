@@ -8,9 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import SimConfig, _short
+from .checks import short as _short
+from .config import SimConfig
+from .io import to_frame
 from .params import Scenario, check_shapes
 from .sim import DEFAULT_CONTROLLER, STATUS_NAMES, Running, SimState, final_instant, rollout
+from .study.progress import instants_callback
 from .validation import validate_batch, validate_scenario
 
 
@@ -52,19 +55,24 @@ class Result:
         """A pandas DataFrame of this result: ``"metrics"`` (one row per scenario: status,
         event time, every named metric) or ``"trajectory"`` (one row per recorded instant,
         single scenario). Needs pandas (``pip install ftibvs-jax[tables]``)."""
-        from .io import to_frame
         return to_frame(self, what)
 
 
-# The controller is a pytree argument (traced parameters, static switches).
-_single = jax.jit(rollout, static_argnames=("cfg",))
+# The controller is a pytree argument (traced parameters, static switches); the progress
+# reporter factory is static (``_progress``: one compiled program per SimConfig).
+_single = jax.jit(rollout, static_argnames=("cfg", "progress"))
 
 
-def _batched_fn(sc, cfg, controller, keys):
-    return jax.vmap(lambda s, k: rollout(s, cfg, controller, k))(sc, keys)
+def _batched_fn(sc, cfg, controller, keys, progress=None):
+    return jax.vmap(lambda s, k: rollout(s, cfg, controller, k, progress))(sc, keys)
 
 
-_batched = jax.jit(_batched_fn, static_argnames=("cfg",))
+_batched = jax.jit(_batched_fn, static_argnames=("cfg", "progress"))
+
+
+def _progress(cfg: SimConfig):
+    """The rollout's progress reporter of ``SimConfig.progress`` (the toolbox's progress line)."""
+    return instants_callback if cfg.progress else None
 
 
 def _to_result(out, cfg=None) -> Result:
@@ -148,7 +156,7 @@ def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=No
         key = _check_key(key, None)
     if validate:
         validate_scenario(sc, cfg, controller)
-    return _with_final(_to_result(_single(sc, cfg, controller, key), cfg), sc, cfg)
+    return _with_final(_to_result(_single(sc, cfg, controller, key, progress=_progress(cfg)), cfg), sc, cfg)
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
@@ -190,4 +198,4 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
         keys = jnp.zeros((B, 2), jnp.uint32)
     else:
         keys = _check_key(keys, B)
-    return _with_final(_to_result(_batched(sc, cfg, controller, keys), cfg), sc, cfg)
+    return _with_final(_to_result(_batched(sc, cfg, controller, keys, progress=_progress(cfg)), cfg), sc, cfg)

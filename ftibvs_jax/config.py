@@ -1,11 +1,11 @@
-"""Static simulation configuration (hashable; Python scalars only, no jnp), and the typed
-scalar checks (``real``, ``integer``, ``boolean``) shared by every file loader."""
+"""Static simulation configuration (hashable; Python scalars only, no jnp); its fields are
+checked by the one validator module, ``ftibvs_jax.checks``."""
 from __future__ import annotations
 
 import dataclasses
 import math
 
-import numpy as np
+from .checks import boolean, integer, is_bool as _is_bool, real, short as _short
 
 SELECTIONS = ("window", "strict")
 LINE0 = ("line", "segment")
@@ -16,58 +16,6 @@ DTYPES = ("float64", "float32")
 CONTROL_PERIOD_RANGE = (1e-4, 1.0)
 DT_MIN = 1e-6
 MAX_STEPS = 2**31 - 1
-
-
-def _short(v, n: int = 60) -> str:
-    r = repr(v)
-    return r if len(r) <= n else r[: n - 3] + "..."
-
-
-def _is_bool(v) -> bool:
-    return isinstance(v, (bool, np.bool_))
-
-
-def real(name: str, v, lo=None, hi=None, lo_open=False, unit: str = "") -> float:
-    """``v`` as a finite float, or a ValueError naming ``name`` and the allowed range.
-
-    Booleans and strings are refused (TOML ``true`` or ``"1.5"`` is not a number);
-    ints and NumPy scalars are accepted and returned as float.
-    """
-    u = f" ({unit})" if unit else ""
-    x = math.nan
-    if not _is_bool(v) and not isinstance(v, (str, bytes)) and getattr(v, "ndim", 0) == 0:
-        try:
-            x = float(v)
-        except (TypeError, ValueError, OverflowError):
-            pass
-    if lo is not None and hi is not None:
-        rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
-    elif lo is not None:
-        rng = f"{'>' if lo_open else '>='} {lo:g}"
-    else:
-        rng = "" if hi is None else f"<= {hi:g}"
-    if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) or (
-            hi is not None and x > hi):
-        raise ValueError(f"{name} must be a finite number {rng}{u}, got {_short(v)}".replace("  ", " "))
-    return x
-
-
-def integer(name: str, v, lo=None, hi=None, what: str = "") -> int:
-    """``v`` as an int (bool, float and str refused), or a ValueError naming ``name``."""
-    w = f" ({what})" if what else ""
-    ok = (not _is_bool(v) and hasattr(v, "__index__") and getattr(v, "ndim", 0) == 0)
-    x = v.__index__() if ok else None
-    if not ok or (lo is not None and x < lo) or (hi is not None and x > hi):
-        rng = (f" >= {lo}" if lo is not None else "") + (f" and <= {hi}" if hi is not None else "")
-        raise ValueError(f"{name} must be an integer{rng}{w}, got {_short(v)}")
-    return x
-
-
-def boolean(name: str, v) -> bool:
-    """``v`` as a bool: only true/false (a TOML string "false" or the number 1 is refused)."""
-    if not _is_bool(v):
-        raise ValueError(f"{name} must be true or false (a boolean, not a string or number), got {_short(v)}")
-    return bool(v)
 
 
 def _set(obj, name, value):

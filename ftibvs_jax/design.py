@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import number
+
 # Activation widths of (24)-(26): not derived (Remark 5: set by the LiDAR's range);
 # the defaults are Sec. IV's.
 DELTA_DEFAULTS = {"delta11": 1.8, "delta12": 0.2, "delta21": 1.0, "delta22": 0.2, "delta_d": 5.0}
@@ -133,13 +135,7 @@ def _fmt(v) -> str:
 
 
 def _num(name, v, positive=False):
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(x) or (positive and x <= 0):
-        raise ValueError(f"{name} must be a finite number{' > 0' if positive else ''}, got {v!r}")
-    return x
+    return float(number(name, v, lo=0 if positive else None, strict=positive))
 
 
 def _pose(name, v):

@@ -21,8 +21,9 @@ import numpy as np
 from . import metrics
 from .params import scenario_to_dict
 from .scenarios import dump
-from .sim import STATUS_NAMES
+from .sim import STATUS_NAMES, Running
 from .study.files import atomic_json, atomic_savez
+from .study.provenance import provenance
 
 TRAJECTORY_KEYS = ("t", "leader", "follower", "pixel", "error", "beta", "control", "h_hat",
                    "vartheta_hat", "f", "sel", "status")
@@ -89,7 +90,6 @@ def write_run(out_dir, res, sc, cfg, meta=None, wall_time=None, seed=None, extra
     ``provenance`` (``study.provenance`` with the full configuration: the SimConfig, every
     scenario table and the metadata).
     """
-    from .study.provenance import provenance
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if res.record is not None:
@@ -215,6 +215,12 @@ def _folder_table(p: Path, what: str):
                      f"failures.csv, nor sub-folders holding them)")
 
 
+def _is_result(x) -> bool:
+    """A ``Result`` of simulate / simulate_batch (told by its fields: the public API sits
+    above this module and imports it)."""
+    return all(hasattr(x, k) for k in ("final", "metrics", "record", "status", "event_time", "config"))
+
+
 def to_frame(source, what: str = "metrics", control_period=None):
     """A pandas DataFrame of a run or a study.
 
@@ -236,12 +242,10 @@ def to_frame(source, what: str = "metrics", control_period=None):
     Raises ImportError (how to install pandas) without pandas; ValueError for a source it
     cannot read.
     """
-    from .api import Result
-    from .sim import Running
     pd = pandas()
     if what not in ("metrics", "trajectory"):
         raise ValueError(f"what must be 'metrics' or 'trajectory', got {what!r}")
-    if isinstance(source, Result):
+    if _is_result(source):
         if what == "trajectory":
             if source.record is None:
                 raise ValueError("this Result has no record (record_every = 0): simulate with record_every >= 1")

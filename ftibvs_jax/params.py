@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._types import Array, pytree_dataclass
-from .config import _short
+from .checks import short as _short
 
 
 @pytree_dataclass

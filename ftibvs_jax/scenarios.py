@@ -3,16 +3,16 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from .config import SimConfig, _short, real
+from .checks import real, short as _short
+from .config import SimConfig
+from .study.config import SCENARIO_NAMES as NAMES, read_toml
 from .params import SHAPES, TABLES, Scenario, as_table, check_shapes, scenario_from_dict, scenario_to_dict
 
-NAMES = ("case1", "case2", "experiment")
 _SIM_KEYS = {f for f in SimConfig.__dataclass_fields__}
 META_KEYS = ("name", "description", "marks")  # optional top-level keys
 
@@ -62,28 +62,6 @@ def parse(d: dict) -> tuple[Scenario, SimConfig, dict]:
         raise ValueError(f"unknown key(s) {sorted(map(str, bad))} in [sim]; allowed: {sorted(_SIM_KEYS)}")
     cfg = SimConfig(**sim)
     return scenario_from_dict(d), cfg, meta
-
-
-def read_toml(path: str | Path) -> dict:
-    """Parse a TOML file; a missing file, a folder, unreadable or non-UTF-8 bytes and a
-    syntax error are each a ValueError naming the file (shared by the scenario, sweep,
-    tuning and falsification loaders)."""
-    p = Path(path)
-    if p.is_dir():
-        raise ValueError(f"{path}: is a folder, not a TOML file (give the path of a .toml file)")
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start}); "
-                         f"TOML files must be UTF-8: re-save it as UTF-8") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
 
 
 def load(name_or_path: str | Path) -> tuple[Scenario, SimConfig, dict]:

@@ -54,7 +54,6 @@ from .kinematics import (Pose, leader_inputs, pose_from_array, pose_rate, pose_s
 from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, PENALTY_CAP, PENALTY_SCALES, rms_error
 from .obstacles import Lidar, lidar
 from .params import Scenario
-from .study.progress import instants_callback
 
 # Status codes (DESIGN 4), in the order they are checked.
 OK, BEHIND, FOV, BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, OCCLUSION, NONFINITE, CONTROL_RANGE_CODE = range(9)
@@ -476,7 +475,7 @@ def block_size(cfg: SimConfig) -> int:
     return cfg.record_every if cfg.record_every > 0 else min(100, cfg.n_control)
 
 
-def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None):
+def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None, progress=None):
     """Simulate ONE scenario (vmap outside for a batch).
 
     Returns (final SimState, Running metrics, record) where the record is a dict of
@@ -488,6 +487,11 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     * T_c; the last row is an instant before t = T (the state at t = T is the final
     SimState, as a row: ``final_instant``). With ``cfg.continuous`` an instant is one RK4
     step dt (= T_c) of the continuous-time loop (DESIGN 5).
+
+    progress: None, or a reporter factory ``progress(K, T_c) -> report``, called once when
+    the rollout is traced; ``report(k)`` runs on the host (``jax.debug.callback``) on about
+    200 blocks with the instants done (``ftibvs_jax.study.progress.instants_callback``; the
+    public API passes it for ``SimConfig.progress``). Static under jit.
     """
     _check_dtype(cfg)
     dtype = jnp.dtype(cfg.dtype)
@@ -502,7 +506,7 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     n_blocks = math.ceil(cfg.n_control / B)
 
     keep = cfg.record_every > 0
-    report = instants_callback(cfg.n_control, cfg.control_period) if cfg.progress else None
+    report = progress(cfg.n_control, cfg.control_period) if progress is not None else None
 
     def inner(c, _):
         s2, r2, rec = step(*c, sc, cfg, controller, ref)
@@ -517,13 +521,13 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
         # One scan per block traces ``step`` once (compile time matters for grad);
         # the block's record is its first instant's.
         carry, recs = jax.lax.scan(inner, carry, None, length=B)
-        if cfg.progress:
+        if report is not None:
             k = carry[0].k
             jax.lax.cond((i % every == 0) | (i == n_blocks - 1), lambda: jax.debug.callback(report, k), lambda: None)
         return carry, (jax.tree_util.tree_map(lambda x: x[0], recs) if keep else None)
 
     if cfg.checkpoint:
         block = jax.checkpoint(block)
-    xs = jnp.arange(n_blocks) if cfg.progress else None     # the default program is unchanged
+    xs = jnp.arange(n_blocks) if report is not None else None     # the default program is unchanged
     (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype)), xs, length=n_blocks)
     return st, to_running(run), recs

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.study import assumption1, leader_path
+from ftibvs_jax.assumption1 import assumption1, leader_path
 
 from .sampling import (MAX_ROWS, SHAPES, apply_vary, broadcast_scenario, build_scenario, check_vary, columns_of,
                        draw, parse_path, path_key, sample_columns, uniform01)
@@ -99,7 +99,7 @@ def _place_obstacles(f: dict, leaves: dict, idx: np.ndarray, key, cfg) -> tuple[
     (global indices; ``leaves`` = their leaves {(table, leaf): [R, ...]}).
 
     Returns (centers [R, N, 2], radii [R, N], reason [R] "" or why rejected): Assumption 1
-    (``ftibvs_jax.study.assumption1``, the check the falsification search uses too) along
+    (``ftibvs_jax.assumption1``, the check the falsification search uses too) along
     the leader's path (closed form, every path_step s over the run): ``clearance`` from
     every obstacle edge beyond r_l, ``separation`` between obstacle edges (R_f passes).
     """

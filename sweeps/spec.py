@@ -2,7 +2,7 @@
 into a ``SweepSpec``: a base scenario, distributions over its leaves (``[vary]``,
 sweeps/sampling.py) and the perturbation models (calibration error, sensor noise,
 actuator limits, static control period / delay groups, random obstacle fields);
-``SweepSpec.build()`` samples every scenario (sweeps/build.py). Every key is checked
+``build.build_sweep(spec)`` samples every scenario (sweeps/build.py imports this module). Every key is checked
 eagerly: ValueError naming the key and the allowed values.
 """
 from __future__ import annotations
@@ -12,7 +12,6 @@ import hashlib
 import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
@@ -22,9 +21,6 @@ from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
 from .sampling import SAMPLER_VERSION, check_dist, check_vary, parse_path
-
-if TYPE_CHECKING:
-    from .build import Sweep
 
 TOP_KEYS = {
     "name": "sweep name (str)",
@@ -161,11 +157,6 @@ class SweepSpec:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return {k: v for k, v in d.items() if v is not None and k != "source"}
-
-    def build(self, n: int | None = None) -> "Sweep":
-        """Sample every scenario of the sweep (see ``build_sweep``)."""
-        from .build import build_sweep
-        return build_sweep(self, n)
 
 
 def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:

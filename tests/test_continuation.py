@@ -1,4 +1,4 @@
-"""Tests of the continuation (tuning.continuation): the annealing schedule and its config
+"""Tests of the continuation (ftibvs_jax.continuation): the annealing schedule and its config
 errors; tuning and falsification on a surrogate report only what the exact law confirms;
 a resumed tuning run continues on its own schedule.
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ftibvs_jax as fj
-from tuning.continuation import Continuation, make_continuation, surrogate_fields
+from ftibvs_jax.continuation import Continuation, make_continuation, surrogate_fields
 
 
 # ---------------------------------------------------------------- the schedule

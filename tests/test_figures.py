@@ -269,7 +269,7 @@ def test_sweep_figures_follow_the_format(tmp_path):
 # ------------------------------------------------------------------ tuning and falsification
 
 def test_tune_loss_clips_a_cma_spike_and_marks_the_crossings(tmp_path, captured):
-    from tuning.cli import compare
+    from tuning.evaluate import compare
     from tuning.evaluate import plot_loss
     g = {"rollouts": np.array([100.0, 200, 400, 800, 1600]), "loss": np.array([3.0, 2.0, 1.2, 1.01, 1.0005])}
     c = {"rollouts": np.array([50.0, 500, 1000, 2000, 4000]), "best": np.array([3.5, 2.0, 1.1, 1.001, 1.0]),

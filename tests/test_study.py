@@ -12,6 +12,7 @@ import pytest
 
 import ftibvs_jax as fj
 from ftibvs_jax import metrics, study
+from ftibvs_jax.assumption1 import REASONS, assumption1, leader_path
 from ftibvs_jax.cli import main as ftibvs_main
 
 
@@ -111,16 +112,16 @@ def test_cost_ratio_floor_and_keys():
 
 # ---------------------------------------------------------------- Assumption 1
 def test_assumption1_reason_codes():
-    _, px, py, _ = study.leader_path(np.zeros((3, 3)), np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1)), 10.0)
+    _, px, py, _ = leader_path(np.zeros((3, 3)), np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1)), 10.0)
     assert px[0, -1] == pytest.approx(10.0) and np.all(py == 0)             # straight along x
     C = np.array([[[5.0, 3.0], [5.0, -3.0]],       # clear of the path, 6 m apart
                   [[5.0, 1.0], [5.0, -3.0]],       # the first is 0.5 m from the leader's disc
                   [[5.0, 3.0], [7.0, 3.0]]])       # clear, edges 1.4 m apart (> 2 r_f = 0.4 m)
     R = np.full((3, 2), 0.3)
     r = np.full(3, 0.2)
-    why = study.assumption1(C, R, px, py, r, r, clearance=0.6)
-    assert why.tolist() == ["", study.ASSUMPTION1_REASONS[0], ""]
-    why = study.assumption1(C, R, px, py, r, r, clearance=0.6, separation=1.5)
+    why = assumption1(C, R, px, py, r, r, clearance=0.6)
+    assert why.tolist() == ["", REASONS[0], ""]
+    why = assumption1(C, R, px, py, r, r, clearance=0.6, separation=1.5)
     assert why.tolist() == ["", "assumption1_leader_clearance", "assumption1_obstacle_separation"]
 
 

@@ -20,7 +20,7 @@ import ftibvs_jax as fj
 from sweeps import load_spec, sample_vary
 from ftibvs_jax.study import leader_path
 from sweeps import broadcast_scenario
-from sweeps.build import check_leaves
+from sweeps.build import build_sweep, check_leaves
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -129,7 +129,7 @@ def test_impossible_obstacle_field():
     spec = load_spec({"base": "case1", "n": 4, "max_attempts": 3, "sim": {"duration": 2.0},
                       "obstacle_field": {"count": 3, "placement": "box", "region": [-1, 1, -1, 1]}})
     with pytest.raises(ValueError, match="impossible obstacle field.*assumption1_leader_clearance"):
-        spec.build()
+        build_sweep(spec)
 
 
 def test_float64_sweep_needs_x64_switched_by_the_caller(tmp_path):
@@ -148,7 +148,7 @@ def test_float64_sweep_needs_x64_switched_by_the_caller(tmp_path):
 def test_obstacle_field_respects_assumption1_and_reports(case2):
     spec = load_spec({"base": "case2", "n": 30, "seed": 2, "sim": {"duration": 30.0},
                       "obstacle_field": {"count": 4, "clearance": 0.5}})
-    sw = spec.build()
+    sw = build_sweep(spec)
     sc = sw.scenarios
     _, px, py, _ = leader_path(sc.robots.leader0, sc.leader.t, sc.leader.v, sc.leader.omega, 30.0, 0.05)
     C, R = sc.obstacles.centers, sc.obstacles.radii
@@ -262,7 +262,7 @@ def test_control_groups_compile_once_each():
     from sweeps.runner import plan_chunks
     spec = load_spec({"base": "experiment", "n": 12, "sim": {"duration": 2.0},
                       "control": {"period": [0.01, 0.05, 0.1], "delay": [0, 1]}})
-    sw = spec.build()
+    sw = build_sweep(spec)
     assert len(sw.configs) == 6 and np.bincount(sw.group).tolist() == [2] * 6
     c = sw.configs[int(sw.group[np.flatnonzero(sw.params["control.period"] == 0.01)[0]])]
     assert c.control_period == 0.01 and c.dt == 0.005 and c.substeps == 2

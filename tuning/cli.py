@@ -26,33 +26,6 @@ from pathlib import Path
 import numpy as np
 
 
-def compare(grad_hist: dict, cma: dict | None, rtol: float = 1e-3) -> dict:
-    """Rollouts each method needs to reach the other's final (best) training loss, exactly
-    and within a relative tolerance ``rtol`` (both reported)."""
-    if cma is None:
-        return {}
-    hist = cma["history"] if "history" in cma else cma
-    gl, gr = np.asarray(grad_hist["loss"]), np.asarray(grad_hist["rollouts"])
-    cb, cr = np.asarray(hist["best"]), np.asarray(hist["rollouts"])
-    g_best = np.minimum.accumulate(gl)
-    cma_final, g_final = float(cb[-1]), float(g_best[-1])
-
-    def first(r, v, target):
-        i = np.flatnonzero(v <= target)
-        return float(r[i[0]]) if i.size else None
-    g_at = first(gr, g_best, cma_final)
-    g_tol = first(gr, g_best, cma_final * (1 + rtol))
-    c_at = first(cr, cb, g_final)
-    c_tol = first(cr, cb, cma_final * (1 + rtol))
-    frac = lambda a, b: (a / b) if (a is not None and b) else None
-    return {"rtol": rtol, "cma_final_loss": cma_final, "cma_rollouts": float(cr[-1]), "grad_final_loss": g_final,
-            "grad_rollouts": float(gr[-1]), "grad_rollouts_to_cma_final": g_at,
-            "grad_rollouts_to_cma_final_rtol": g_tol, "cma_rollouts_to_cma_final_rtol": c_tol,
-            "fraction_of_cma_rollouts": frac(g_at, float(cr[-1])),
-            "fraction_rtol": frac(g_tol, c_tol),
-            "cma_rollouts_to_grad_final": c_at}
-
-
 def format_compare(c: dict) -> str:
     if not c:
         return ""
@@ -145,7 +118,7 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
     import jax
     jax.config.update("jax_enable_x64", True)
     from .cmaes import run_cmaes
-    from .evaluate import evaluate, format_tables, write_figures, write_tuned_scenarios
+    from .evaluate import compare, evaluate, format_tables, write_figures, write_tuned_scenarios
     from ftibvs_jax.study import atomic_write, provenance
 
     from .config import check_iters, load_config

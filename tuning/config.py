@@ -6,10 +6,11 @@ import copy
 import dataclasses
 import hashlib
 import json
-import math
 from pathlib import Path
 
 import ftibvs_jax as fj
+from ftibvs_jax.checks import number as check_number
+from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 
 from .objective import GRAD_MODES, make_weights
@@ -50,8 +51,7 @@ class TuneConfig:
         return d
 
     def continuation(self, exact=None):
-        """The surrogate schedule of [surrogate] / [continuation] (tuning.continuation)."""
-        from .continuation import make_continuation
+        """The surrogate schedule of [surrogate] / [continuation] (ftibvs_jax.continuation)."""
         return make_continuation(self.raw.get("surrogate"), self.raw.get("continuation"), exact)
 
     def cmaes(self) -> dict:
@@ -73,29 +73,6 @@ def load_config(path_or_dict) -> TuneConfig:
         return _check(raw, source)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}" if source else str(exc)) from None
-
-
-def check_number(where: str, v, lo=None, hi=None, integer: bool = False, strict: bool = False,
-                 strict_hi: bool = False, note: str = ""):
-    """``v`` if it is a finite number (an integer if ``integer``; booleans and strings are
-    not numbers) within [lo, hi] (open where ``strict``/``strict_hi``); else ValueError
-    naming ``where`` and the allowed range."""
-    kind = "an integer" if integer else "a finite number"
-    rng = []
-    if lo is not None:
-        rng.append(f"{'>' if strict else '>='} {lo}")
-    if hi is not None:
-        rng.append(f"{'<' if strict_hi else '<='} {hi}")
-    want = f"{kind}{' ' + ' and '.join(rng) if rng else ''}{note}"
-    ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-          and (not integer or isinstance(v, int)))
-    if ok and lo is not None:
-        ok = v > lo if strict else v >= lo
-    if ok and hi is not None:
-        ok = v < hi if strict_hi else v <= hi
-    if not ok:
-        raise ValueError(f"{where} must be {want}, got {v!r}")
-    return v
 
 
 def check_iters(iters):
@@ -158,7 +135,7 @@ def _check(raw: dict, source) -> TuneConfig:
     check_number("cmaes.max_generations", c["max_generations"], lo=1, integer=True)
     if "paper" in raw:
         check_keys("[paper]", raw["paper"], PAPER_KEYS)
-    cfg.continuation()                     # [surrogate] / [continuation] (tuning.continuation)
+    cfg.continuation()                     # [surrogate] / [continuation] (ftibvs_jax.continuation)
     obj = dict(raw["objective"])
     normalise = obj.pop("normalise", True)
     make_weights(obj, normalise)

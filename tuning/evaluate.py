@@ -33,6 +33,33 @@ METRIC_NAMES = ("rms_error_m", "rms_error_n", "itae_m", "itae_n", "settle_m", "s
 COLUMNS = ("cost", "fail_rate", "n") + METRIC_NAMES
 
 
+def compare(grad_hist: dict, cma: dict | None, rtol: float = 1e-3) -> dict:
+    """Rollouts each method needs to reach the other's final (best) training loss, exactly
+    and within a relative tolerance ``rtol`` (both reported)."""
+    if cma is None:
+        return {}
+    hist = cma["history"] if "history" in cma else cma
+    gl, gr = np.asarray(grad_hist["loss"]), np.asarray(grad_hist["rollouts"])
+    cb, cr = np.asarray(hist["best"]), np.asarray(hist["rollouts"])
+    g_best = np.minimum.accumulate(gl)
+    cma_final, g_final = float(cb[-1]), float(g_best[-1])
+
+    def first(r, v, target):
+        i = np.flatnonzero(v <= target)
+        return float(r[i[0]]) if i.size else None
+    g_at = first(gr, g_best, cma_final)
+    g_tol = first(gr, g_best, cma_final * (1 + rtol))
+    c_at = first(cr, cb, g_final)
+    c_tol = first(cr, cb, cma_final * (1 + rtol))
+    frac = lambda a, b: (a / b) if (a is not None and b) else None
+    return {"rtol": rtol, "cma_final_loss": cma_final, "cma_rollouts": float(cr[-1]), "grad_final_loss": g_final,
+            "grad_rollouts": float(gr[-1]), "grad_rollouts_to_cma_final": g_at,
+            "grad_rollouts_to_cma_final_rtol": g_tol, "cma_rollouts_to_cma_final_rtol": c_tol,
+            "fraction_of_cma_rollouts": frac(g_at, float(cr[-1])),
+            "fraction_rtol": frac(g_tol, c_tol),
+            "cma_rollouts_to_grad_final": c_at}
+
+
 def summary_row(info, cfg: fj.SimConfig) -> dict:
     """One table row from a loss info dict (NumPy): cost, failure rate and causes, and the
     aggregated metrics ``METRIC_NAMES``."""
@@ -156,11 +183,10 @@ def plot_loss(grad_hist: dict | None, cma_hist: dict | None, path, rtol: float =
     magnitude) are drawn as triangles on the top edge, the largest value written there.
     Right: the excess of each method's best-so-far loss over CMA-ES's final loss, relative,
     with the ``rtol`` line and the rollouts at which each method first comes within it (the
-    numbers ``tuning.cli.compare`` reports).
+    numbers ``compare`` reports).
     Args: the histories of ``read_log`` (``rollouts``, ``loss`` / ``best``, ``mean`` [K]); path.
     """
     from ftibvs_jax.plotting import pyplot, save_figure
-    from .cli import compare
     plt = pyplot()
     g = grad_hist if grad_hist is not None and len(grad_hist["loss"]) else None
     c = cma_hist if cma_hist is not None and len(cma_hist["best"]) else None

@@ -51,13 +51,14 @@ def build_set(t: dict, default_seed: int = 0) -> ScenarioSet:
         n = len(scs)
         return ScenarioSet(batch, np.zeros((n, 2), np.uint32), cfg, {"scenario": np.arange(n)},
                            {"n": n, "fixed": list(t["scenarios"])}, fj.FTIBVSC())
-    from sweeps import load_spec  # the sweeps' spec language (DESIGN 1)
+    from sweeps.build import build_sweep      # the sweeps' spec language, shared (docs/design.md §2)
+    from sweeps.spec import load_spec
     d = dict(t)
     d.setdefault("name", "tune")
     d["sim"] = {k: v for k, v in sim.items() if k != "record_every"}
     d.setdefault("seed", default_seed)
     spec = load_spec(d)
-    sw = spec.build()
+    sw = build_sweep(spec)
     if len(sw.configs) != 1:
         raise ValueError(f"a tuning scenario set must have one static SimConfig (no [control] "
                          f"variation); this one has {len(sw.configs)}")

@@ -14,12 +14,9 @@
   one line with exit code 2, Ctrl-C as one line with the resume command and exit code 130).
 - ``timing``: one gradient-cost timer (``cost_ratio``): how many forward rollouts one
   gradient step is counted as.
-- ``assumption1``: the leader's closed-form path and the one Assumption-1 check (with its
-  reason codes) used by the sweeps' obstacle fields and the falsification search.
 
 Nothing here imports matplotlib, optax or a study package.
 """
-from .assumption1 import REASONS as ASSUMPTION1_REASONS, assumption1, leader_path
 from .config import check_keys, read_config, resolve_path
 from .files import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
 from .progress import Progress
@@ -27,6 +24,6 @@ from .provenance import git_info, package_version, provenance, version_string
 from .cli import add_version, resume_line, run_main
 from .timing import cost_ratio
 
-__all__ = ["ASSUMPTION1_REASONS", "assumption1", "leader_path", "check_keys", "read_config", "resolve_path",
+__all__ = ["check_keys", "read_config", "resolve_path",
            "RUN_FILE", "atomic_json", "atomic_savez", "atomic_write", "claim_folder", "Progress", "cost_ratio",
            "git_info", "package_version", "provenance", "version_string", "add_version", "resume_line", "run_main"]

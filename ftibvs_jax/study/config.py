@@ -1,9 +1,36 @@
 """Config files of the studies: TOML (or an already-parsed dict), relative paths resolved
-against the file, unknown keys refused with the allowed ones named."""
+against the file, unknown keys refused with the allowed ones named. The one TOML reader
+(``read_toml``: scenarios, sweep specs, tuning and falsification configs)."""
 from __future__ import annotations
 
 import copy
+import tomllib
 from pathlib import Path
+
+# the scenarios shipped in ftibvs_jax/scenarios/ (``ftibvs_jax.NAMES``, ``fj.load(name)``)
+SCENARIO_NAMES = ("case1", "case2", "experiment")
+
+
+def read_toml(path: str | Path) -> dict:
+    """Parse a TOML file; a missing file, a folder, unreadable or non-UTF-8 bytes and a
+    syntax error are each a ValueError naming the file (shared by the scenario, sweep,
+    tuning and falsification loaders)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{path}: is a folder, not a TOML file (give the path of a .toml file)")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start}); "
+                         f"TOML files must be UTF-8: re-save it as UTF-8") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
 
 
 def check_keys(where: str, got, allowed) -> None:
@@ -19,7 +46,6 @@ def read_config(source, what: str, shipped_dir: Path | None = None) -> tuple[dic
 
     ``what`` names the kind of file in the error, e.g. "sweep spec".
     """
-    from ..scenarios import read_toml
     if isinstance(source, dict):
         return copy.deepcopy(source), None
     p = Path(source)
@@ -47,11 +73,10 @@ def resolve_path(value, source, key: str = "base") -> str:
 
     ValueError names ``key`` and the rule; it never shows anything read from the named file.
     """
-    from ..scenarios import NAMES
     if not isinstance(value, str) or not value:
-        raise ValueError(f"{key} must be a shipped scenario name ({', '.join(NAMES)}) or a relative path to a "
+        raise ValueError(f"{key} must be a shipped scenario name ({', '.join(SCENARIO_NAMES)}) or a relative path to a "
                          f".toml scenario file, got {type(value).__name__}")
-    if value in NAMES or source is None:
+    if value in SCENARIO_NAMES or source is None:
         return value
     folder = Path(source).parent
     if Path(value).is_absolute() or Path(value).drive:
@@ -65,5 +90,5 @@ def resolve_path(value, source, key: str = "base") -> str:
                          f"scenario there")
     if Path(value).suffix != ".toml":
         raise ValueError(f"{key} = {value!r} in {source}: a scenario file must be a .toml file (or use a shipped "
-                         f"name: {', '.join(NAMES)})")
+                         f"name: {', '.join(SCENARIO_NAMES)})")
     return str(folder / value)

@@ -22,12 +22,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .._version import __version__
+
 PACKAGE = "ftibvs-jax"
 
 
 def package_version() -> str:
     """The version of ftibvs-jax (``ftibvs_jax.__version__``)."""
-    from .. import __version__
     return __version__
 
 

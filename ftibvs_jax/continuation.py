@@ -1,5 +1,6 @@
 """Continuation: anneal the differentiable surrogate of the law over the iterations of a
-search (gain tuning, falsification), and keep the exact law for everything reported.
+search (gain tuning, falsification), and keep the exact law (``SimConfig.exact_law``) for
+everything reported. A model module (pure, no files) that tuning and falsify both use.
 
 The surrogate is the exact law's ``SimConfig`` with some fields overridden (a config's
 ``[surrogate]`` table): ``smooth_sig`` (eps of the smoothed sig(x)^a, DESIGN 7),
@@ -23,9 +24,9 @@ cannot be overridden: the surrogate runs the same scenarios as the exact law.
 from __future__ import annotations
 
 import dataclasses
-import math
 
-import ftibvs_jax as fj
+from .checks import number
+from .config import SimConfig
 
 SCHEDULES = ("geometric", "linear")
 CONT_KEYS = {"stages", "schedule"}
@@ -36,7 +37,7 @@ FIXED_FIELDS = ("duration", "dt", "control_period", "dtype", "record_every", "ch
 
 def surrogate_fields() -> tuple:
     """The SimConfig fields a ``[surrogate]`` table may set (all but ``FIXED_FIELDS``)."""
-    return tuple(f.name for f in dataclasses.fields(fj.SimConfig) if f.name not in FIXED_FIELDS)
+    return tuple(f.name for f in dataclasses.fields(SimConfig) if f.name not in FIXED_FIELDS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +71,7 @@ class Continuation:
             out[name] = a * (b / a) ** f if self.schedule == "geometric" else a + (b - a) * f
         return out
 
-    def config(self, exact: fj.SimConfig, stage: int) -> fj.SimConfig:
+    def config(self, exact: SimConfig, stage: int) -> SimConfig:
         """The surrogate SimConfig of ``stage`` (the exact config when disabled)."""
         return exact.replace(**self.values(stage)) if self.enabled else exact
 
@@ -82,14 +83,8 @@ class Continuation:
         return ", ".join(parts) + (f" ({self.schedule}, {self.stages} stages)" if self.anneal else "")
 
 
-def _num(where, v):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"{where} must be a finite number, got {v!r}")
-    return float(v)
-
-
 def make_continuation(surrogate: dict | None, continuation: dict | None = None,
-                      exact: fj.SimConfig | None = None, where: str = "") -> Continuation:
+                      exact: SimConfig | None = None, where: str = "") -> Continuation:
     """Check and build a Continuation from the ``[surrogate]`` and ``[continuation]`` tables.
 
     Raises ValueError naming the key: an unknown or fixed SimConfig field, a start/end that
@@ -122,7 +117,7 @@ def make_continuation(surrogate: dict | None, continuation: dict | None = None,
             extra = set(v) - {"start", "end"}
             if extra or not {"start", "end"} <= set(v):
                 raise ValueError(f"{p}surrogate.{k} must be a value or {{ start = .., end = .. }}, got {v!r}")
-            a, b = _num(f"{p}surrogate.{k}.start", v["start"]), _num(f"{p}surrogate.{k}.end", v["end"])
+            a, b = (float(number(f"{p}surrogate.{k}.{e}", v[e])) for e in ("start", "end"))
             if schedule == "geometric" and not (a > 0 and b > 0):
                 raise ValueError(f"{p}surrogate.{k}: a geometric schedule needs start > 0 and end > 0, "
                                  f"got start = {a!r}, end = {b!r}")
@@ -130,7 +125,7 @@ def make_continuation(surrogate: dict | None, continuation: dict | None = None,
         else:
             fixed.append((k, v))
     cont = Continuation(tuple(fixed), tuple(anneal), int(stages), schedule)
-    base = exact or fj.SimConfig(duration=1.0, dt=0.01, control_period=0.01)
+    base = exact or SimConfig(duration=1.0, dt=0.01, control_period=0.01)
     for st in {0, cont.stages - 1}:
         try:
             cont.config(base, st)

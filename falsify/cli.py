@@ -33,8 +33,7 @@ def _setup():
 
 
 def _surrogate(prob) -> str:
-    c = prob.continuation
-    return c.describe() if c is not None else f"smooth_sig {prob.smooth_sig}"
+    return prob.continuation.describe()
 
 
 def plot_comparison(traces, path, title="", causes=None):
@@ -214,7 +213,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
     summ = {"name": prob.name, "description": prob.description, "parameters": list(prob.layout.names),
             "low": list(prob.layout.low), "high": list(prob.layout.high), "periods": list(prob.periods),
             "duration": prob.cfg.duration, "dt": prob.cfg.dt, "starts": prob.starts, "steps": prob.steps,
-            "lr": prob.lr, "smooth_sig": prob.smooth_sig, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
+            "lr": prob.lr, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
             "cost_ratio": ratio, "timing": timing, "feasible_fraction": feasibility(prob),
             "gradient": per_method(grad_tr, t_grad),
             "random": per_method(traces[1], t_rand) if len(traces) > 1 else None,

@@ -26,7 +26,9 @@ SEARCH_LEAVES = ("robots.follower0", "robots.leader0", "robots.h", "robots.h_hat
 
 TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions", "search",
             "baseline", "output", "surrogate", "continuation"}
-SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "smooth_sig": 0.01, "periods": None,
+# the search's surrogate when a config has no [surrogate] / [continuation] table
+DEFAULT_SURROGATE = {"smooth_sig": 0.01}
+SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
                "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
                "restart": True}
 OBJECTIVES = ("hard", "smooth")
@@ -70,7 +72,6 @@ class FalsifyProblem:
     starts: int
     steps: int
     lr: float
-    smooth_sig: float
     grad_mode: str
     objective: str
     temperature: float
@@ -83,20 +84,17 @@ class FalsifyProblem:
     ratio: float              # 0 = measure
     figures: bool
     max_saved: int
-    continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation], or None
+    continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation]
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
         metrics-only (confirmation, baseline) or exact with a record (saved failures)."""
-        c = self.cfg.replace(control_period=float(period), progress=False)
+        c = self.cfg.replace(control_period=float(period), progress=False)      # exact (load_config)
         if record:
-            return c.replace(smooth_sig=0.0, record_every=1, checkpoint=False)
-        if smooth:
-            c = c.replace(smooth_sig=0.0, record_every=0, checkpoint=True)
-            if self.continuation is not None:      # the stage-0 surrogate (search.search_config per stage)
-                return self.continuation.config(c, 0)
-            return c.replace(smooth_sig=self.smooth_sig)
-        return c.replace(smooth_sig=0.0, record_every=0, checkpoint=False)
+            return c.replace(record_every=1, checkpoint=False)
+        if smooth:                                 # the stage-0 surrogate (search.search_config per stage)
+            return self.continuation.config(c.replace(record_every=0, checkpoint=True), 0)
+        return c.replace(record_every=0, checkpoint=False)
 
     @property
     def low(self):
@@ -188,6 +186,10 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         raise ValueError("[sim] must be a table of SimConfig fields")
     check_keys("[sim]", sim, set(fj.SimConfig.__dataclass_fields__) - {"record_every", "checkpoint", "smooth_sig", "progress"})
     cfg = cfg.replace(**sim)
+    if isinstance(d.get("search"), dict) and "smooth_sig" in d["search"]:
+        raise ValueError(f"search.smooth_sig is no longer read: the search's smoothing is set in one place, "
+                         f"surrogate.smooth_sig (a [surrogate] table: smooth_sig = {d['search']['smooth_sig']!r}, "
+                         f"or {{ start = .., end = .. }} annealed by [continuation])")
     s = _table(d.get("search"), "search", SEARCH_KEYS)
     a = _table(d.get("assumptions"), "assumptions", ASSUMPTION_KEYS)
     bl = _table(d.get("baseline"), "baseline", BASELINE_KEYS)
@@ -211,21 +213,17 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     if not isinstance(s["restart"], bool) or not isinstance(bl["enabled"], bool) or not isinstance(out["figures"], bool):
         raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
     sep = a["separation"]
-    cont = None
-    if "surrogate" in d or "continuation" in d:    # ftibvs_jax.continuation: replaces search.smooth_sig
-        if "smooth_sig" in (d.get("search") or {}):
-            raise ValueError("search.smooth_sig and [surrogate] both set the search's surrogate: "
-                             "give smooth_sig in [surrogate] only")
-        cont = make_continuation(d.get("surrogate"), d.get("continuation"), cfg)
+    # the search's surrogate: [surrogate] / [continuation] (ftibvs_jax.continuation), else DEFAULT_SURROGATE
+    sur = d.get("surrogate", None if "continuation" in d else DEFAULT_SURROGATE)
+    cont = make_continuation(sur, d.get("continuation"), cfg)
     prob = FalsifyProblem(
         name=str(d.get("name", meta.get("name", "falsify"))), description=str(d.get("description", "")),
-        base=base, cfg=cfg.replace(record_every=0, checkpoint=False, smooth_sig=0.0, progress=False,
-                                   control_period=periods[0]),
+        base=base, cfg=cfg.exact_law().replace(record_every=0, checkpoint=False, progress=False,
+                                               control_period=periods[0]),
         meta=meta, layout=make_layout(base, d.get("bounds")), periods=periods,
         seed=_number("seed", d.get("seed", 0), 0, integer=True), starts=starts,
         steps=_number("search.steps", s["steps"], 0, integer=True),
         lr=_number("search.lr", s["lr"], 0.0, strict_lo=True),
-        smooth_sig=_number("search.smooth_sig", s["smooth_sig"], 0.0),
         grad_mode=s["grad_mode"], objective=s["objective"], temperature=_number("search.temperature", s["temperature"], 0.0, strict_lo=True),
         backtrack=_number("search.backtrack", s["backtrack"], 0, integer=True), restart=s["restart"],
         clearance=_number("assumptions.clearance", a["clearance"]),

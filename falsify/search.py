@@ -21,11 +21,11 @@ smooth penalties; occlusion as the obstacles) and soft-minned across with temper
       = 3 px = 0.6 scales, the same for every scenario), so its gradient barely moves the
       starts toward short dips; hence "hard" is the default.
 A frozen (failed) rollout keeps a finite J and finite gradients (DESIGN 4, 7).
-The search rollouts use the smoothing ``smooth_sig`` > 0 (DESIGN 7), or the surrogate of a
-``[surrogate]`` table annealed over the steps by ``[continuation]`` (ftibvs_jax.continuation:
-step k runs stage ``stage_of(k, steps)``); every iterate is then re-simulated with the
-exact law (the base scenario's SimConfig, smooth_sig = 0) and only exact failures and exact
-margins count. A start
+The search rollouts use the surrogate of the ``[surrogate]`` table (by default
+``smooth_sig = 0.01``, DESIGN 7), annealed over the steps by ``[continuation]``
+(ftibvs_jax.continuation: step k runs stage ``stage_of(k, steps)``); every iterate is then
+re-simulated with the exact law (``SimConfig.exact_law()`` of the base scenario's config)
+and only exact failures and exact margins count. A start
 whose exact rollout failed is recorded and restarted from a fresh valid sample.
 
 Assumptions (``check``): every iterate satisfies Assumption 3 at t = 0 (the core/sweeps
@@ -138,20 +138,14 @@ class Trace:
 
 def search_config(prob: FalsifyProblem, period: float, step: int = 0) -> fj.SimConfig:
     """The SimConfig of the search rollouts at ``step``: the surrogate of the continuation's
-    stage of that step (``[surrogate]``), else the legacy ``search.smooth_sig`` smoothing."""
-    cfg = prob.config_for(period, smooth=True)
+    stage of that step (``[surrogate]``, by default ``config.DEFAULT_SURROGATE``)."""
     c = prob.continuation
-    if c is not None and c.enabled:
-        return c.config(prob.config_for(period).replace(checkpoint=True), c.stage_of(step, prob.steps))
-    return cfg
+    return c.config(prob.config_for(period).replace(checkpoint=True), c.stage_of(step, prob.steps))
 
 
 def surrogate_is_exact(prob: FalsifyProblem) -> bool:
     """True when the search rollouts are the exact law's (no confirmation run needed)."""
-    c = prob.continuation
-    if c is not None:
-        return not c.enabled
-    return prob.smooth_sig == 0
+    return prob.continuation.is_exact(prob.cfg)
 
 
 def measure_ratio(prob: FalsifyProblem, z: np.ndarray, ctrl=None) -> tuple[float, dict]:

@@ -71,6 +71,10 @@ class Continuation:
             out[name] = a * (b / a) ** f if self.schedule == "geometric" else a + (b - a) * f
         return out
 
+    def is_exact(self, exact: SimConfig) -> bool:
+        """True when no stage changes ``exact`` (e.g. ``smooth_sig = 0``): the search runs the exact law."""
+        return all(self.config(exact, s) == exact for s in range(self.stages))
+
     def config(self, exact: SimConfig, stage: int) -> SimConfig:
         """The surrogate SimConfig of ``stage`` (the exact config when disabled)."""
         return exact.replace(**self.values(stage)) if self.enabled else exact

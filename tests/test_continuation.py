@@ -60,7 +60,10 @@ def test_config_tables_are_checked():
         load_config(small_config(surrogate={"delay": 1}))
     d = {"name": "x", "base": "case2", "sim": {"duration": 2.0}, "bounds": {"leader.omega[0]": [0.0, 0.1]},
          "search": {"smooth_sig": 0.01}, "surrogate": {"smooth_sig": 0.02}}
-    with pytest.raises(ValueError, match="search.smooth_sig and \\[surrogate\\] both"):
+    with pytest.raises(ValueError, match="search.smooth_sig is no longer read.*surrogate.smooth_sig"):
+        falsify_config(d)
+    del d["surrogate"]                          # the legacy key alone is the same error
+    with pytest.raises(ValueError, match="surrogate.smooth_sig"):
         falsify_config(d)
 
 

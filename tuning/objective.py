@@ -28,6 +28,7 @@ import numpy as np
 
 import ftibvs_jax as fj
 from ftibvs_jax.metrics import INT_KEYS
+from ftibvs_jax.sim import DEFAULT_CONTROLLER
 
 from .params import ParamSpec
 
@@ -65,8 +66,6 @@ def make_weights(d: dict | None, normalise: bool = True) -> Weights:
         raise ValueError(f"objective weights are all zero: give at least one of {list(INT_KEYS)} a weight > 0")
     return Weights(vals, float(d.get("fail", 10.0)), bool(normalise))
 
-
-DEFAULT_CONTROLLER = fj.FTIBVSC()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Gradient memory/time benchmark over a long horizon (issue 4; DESIGN 7).
+"""Gradient memory/time benchmark over a long horizon (issue 4; design §8).
 
 A gradient of a tracking cost with respect to the gains over K control instants
 for B scenarios (Case I, or ``--scenario case2`` with obstacles active part of the time;

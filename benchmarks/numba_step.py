@@ -1,14 +1,14 @@
 """numba ``prange`` implementation of the closed-loop step: the speed peer of issue 10.
 
-The same step as the project's exact law (Dai et al., IEEE TCST 2024, Secs. II-III; DESIGN.md
-sections 2-4), written independently from the paper, DESIGN.md and the NumPy reference
+The same step as the project's exact law (Dai et al., IEEE TCST 2024, Secs. II-III; docs/design.md
+§4-6), written independently from the paper, docs/design.md and the NumPy reference
 (tests/reference/ftibvs_ref.py): no clamps, no smoothing. Per scenario and control instant t_k:
 
   sense    camera projection (5)-(7); Line 0 geometry of the N obstacles (lambda_j, d_j, r_jf,
            r_j (23), side), window (or strict) selection of O1/O2, rho_1, rho_2, activations
            (24)-(28); mu (18)-(21); projection (17), (22) with the bounds (31);
   events   behind, fov (10), boundary (14), collision_leader (4), collision_obstacle,
-           occlusion, in this order (DESIGN.md 4); the first event freezes the scenario;
+           occlusion, in this order (design §6); the first event freezes the scenario;
   control  eta (32), G, H, xi (33), control (36), adaptive law (37), observer (38) as printed;
   advance  RK4 of both unicycles (1)-(3) with (v_f, w_f) held over T_c, T_c/dt substeps, the
            leader's piecewise-constant schedule read at the RK4 stage times; explicit Euler for

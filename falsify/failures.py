@@ -20,7 +20,7 @@ from .space import unbatched_scenario
 def geometry(rec: dict, sc, period: float, event_time: float) -> dict:
     """What the scene looks like at a failure (from the exact record): which side of the
     box or tube was left, the selected obstacles and where they lie on Line 0 (lam < 0:
-    beyond the leader, the far-side selection of DESIGN 6), speeds before the event."""
+    beyond the leader, the far-side selection of design §7), speeds before the event."""
     k = int(round(event_time / period))
     k = min(max(k, 0), len(rec["t"]) - 1)
     kp = max(k - 1, 0)
@@ -41,7 +41,7 @@ def geometry(rec: dict, sc, period: float, event_time: float) -> dict:
     out["selected_before_event"] = sel
     obs = []
     if len(R):
-        # the core's Line 0 geometry (infinite line, DESIGN 2), not a NumPy copy of it
+        # the core's Line 0 geometry (infinite line, design §7), not a NumPy copy of it
         li = lidar(Lp[0], Lp[1], Fp[0], Fp[1], math.cos(Lp[2]), math.sin(Lp[2]), fj.Obstacles(C, R))
         lam, d, r_jf = (np.asarray(v, np.float64) for v in (li.lam, li.d, li.r_jf))
         for j in range(len(R)):

@@ -20,9 +20,9 @@ smooth penalties; occlusion as the obstacles) and soft-minned across with temper
       the time average is dominated by the persistent steady-state tube margin (beta_inf_n
       = 3 px = 0.6 scales, the same for every scenario), so its gradient barely moves the
       starts toward short dips; hence "hard" is the default.
-A frozen (failed) rollout keeps a finite J and finite gradients (DESIGN 4, 7).
+A frozen (failed) rollout keeps a finite J and finite gradients (design §6, §8).
 The search rollouts use the surrogate of the ``[surrogate]`` table (by default
-``smooth_sig = 0.01``, DESIGN 7), annealed over the steps by ``[continuation]``
+``smooth_sig = 0.01``, design §8), annealed over the steps by ``[continuation]``
 (ftibvs_jax.continuation: step k runs stage ``stage_of(k, steps)``); every iterate is then
 re-simulated with the exact law (``SimConfig.exact_law()`` of the base scenario's config)
 and only exact failures and exact margins count. A start

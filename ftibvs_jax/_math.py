@@ -33,7 +33,7 @@ def sig(x, a, eps=0.0):
     ``eps == 0`` (Python float, static) is the exact law: its derivative at x = 0
     is infinite for a < 1; we return the subgradient 0 there. ``eps > 0`` is the
     optional smoothing x (x^2 + eps^2)^((a-1)/2), smooth everywhere, used only
-    when asked for (DESIGN 7).
+    when asked for (design §8).
     """
     if eps > 0.0:
         r = x * x + eps * eps
@@ -67,7 +67,7 @@ def cos_sin(a):
     """(cos a, sin a) for the small rotation angles of one RK4 stage.
 
     The headings are carried as unit (cos, sin) pairs advanced by rotation, so
-    the hot loop calls no sin/cos of the headings themselves (DESIGN 8). The
+    the hot loop calls no sin/cos of the headings themselves (design §4). The
     angles here are omega*dt-sized; a degree-12 Taylor polynomial of a/16
     followed by four double-angle steps is exact to ~1e-15 relative for |a| < 8
     and costs a few multiplies (sin/cos cost 10-30x an exp in XLA on CPU).

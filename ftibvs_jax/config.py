@@ -24,7 +24,7 @@ def _set(obj, name, value):
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Everything that changes the compiled program (DESIGN 3).
+    """Everything that changes the compiled program (design §3).
 
     Every field is type-checked (a boolean is ``True``/``False``, a number is an int or
     float, never a bool or a string) and range-checked eagerly; a bad value is a
@@ -34,22 +34,22 @@ class SimConfig:
       duration: simulated time T (s), > 0 and a whole number K of control periods (a
         duration such as 10.003 s at T_c = 0.01 s is refused, naming the nearest valid
         ones, instead of being rounded); the rollout has ``n_control`` = K control
-        instants t_k = k * T_c, k = 0..K-1, and ends in the state at t = T (DESIGN 5).
+        instants t_k = k * T_c, k = 0..K-1, and ends in the state at t = T (design §5).
       dt: RK4 step of both unicycles (s), >= DT_MIN = 1e-6.
       control_period: T_c (s), a whole multiple of dt, in CONTROL_PERIOD_RANGE
         [1e-4, 1] s (1 Hz to 10 kHz). With ``continuous`` it must equal dt.
       selection: obstacle selection rule, "window" (default) or "strict" (0 < lambda < 1).
       line0: "line" (the paper's infinite Line 0) or "segment" (distances to the
-        leader-follower segment; DESIGN 6).
+        leader-follower segment; design §7).
       dtype: "float64" (reproduction) or "float32" (speed).
       record_every: keep a record every this many control instants (1 <= . <= K), or 0
         for a metrics-only rollout.
       checkpoint: rematerialise each record block in the backward pass
         (memory ~ T / record_every + record_every instead of ~ T).
       smooth_sig: eps of the optional smoothing of sig(x)^a (finite, >= 0; 0 = exact
-        law, DESIGN 7).
+        law, design §8).
       select_tau: tau (m) of the surrogate's soft obstacle selection (finite, >= 0;
-        0 = the paper's hard argmin; > 0 needs selection = "window"; DESIGN 8).
+        0 = the paper's hard argmin; > 0 needs selection = "window"; design §8).
         ``smooth_sig > 0`` or ``select_tau > 0`` is the differentiable surrogate
         (``is_surrogate``); ``exact_law()`` is the same config with both 0.
       noise: apply the scenario's sensor-noise standard deviations (needs a key).
@@ -59,7 +59,7 @@ class SimConfig:
       continuous: integrate the paper's continuous-time closed loop instead of sampling
         it: the controller and its ODEs (17), (37), (38) are evaluated at every RK4
         stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
-        step dt (DESIGN 5). Needs control_period = dt (events, metrics and the record
+        step dt (design §5). Needs control_period = dt (events, metrics and the record
         then run at every RK4 step), delay = 0 and noise = false.
 
     The horizon is limited by the scan's int32 counters: the instants the scan runs

@@ -3,7 +3,7 @@ search (gain tuning, falsification), and keep the exact law (``SimConfig.exact_l
 everything reported. A model module (pure, no files) that tuning and falsify both use.
 
 The surrogate is the exact law's ``SimConfig`` with some fields overridden (a config's
-``[surrogate]`` table): ``smooth_sig`` (eps of the smoothed sig(x)^a, DESIGN 7),
+``[surrogate]`` table): ``smooth_sig`` (eps of the smoothed sig(x)^a, design §8),
 ``line0 = "segment"``, and whatever smoothing fields the core's ``SimConfig`` has (the soft
 obstacle selection's temperature, the barrier penalties). A field is either a constant
 (``line0 = "segment"``) or annealed, ``{ start = .., end = .. }``: over the N iterations of

@@ -7,7 +7,7 @@ so they can be vmapped and differentiated) with
   ``control(obs, internal, scenario, config) -> (v_f, omega_f, internal', aux)``,
 where ``obs`` holds only what the robot senses (pixel, theta_lf, LiDAR readings;
 never the true state) and ``internal'`` is the internal state one control period
-later (explicit Euler over T_c, DESIGN 5). A controller with internal state also
+later (explicit Euler over T_c, design §5). A controller with internal state also
 implements ``rates(obs, internal, scenario, config) -> (v_f, omega_f, d internal/dt, aux)``
 for the continuous-time mode (``SimConfig.continuous``); one without (an empty pytree)
 needs only ``control``. ``aux`` is a dict with the keys of
@@ -112,7 +112,7 @@ class FTIBVSC:
 
     def control(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig):
         """(v_f, omega_f, internal one control period later, aux): ``rates`` followed by one
-        explicit Euler step of length T_c (the sampled-data loop, DESIGN 5)."""
+        explicit Euler step of length T_c (the sampled-data loop, design §5)."""
         return self._law(obs, st, sc, cfg, cfg.control_period)
 
     def rates(self, obs: Observation, st: FTState, sc: Scenario, cfg: SimConfig):
@@ -120,7 +120,7 @@ class FTIBVSC:
 
         Returns (v_f (m/s), omega_f (rad/s) of (36), rate, aux) where ``rate`` is an
         FTState holding d/dt of each leaf: the projected boundary rates (17), h_hat_dot
-        (37) and vartheta_hat_dot (38). The continuous-time mode (DESIGN 5) integrates
+        (37) and vartheta_hat_dot (38). The continuous-time mode (design §5) integrates
         it jointly with the plant by RK4; ``control`` takes one Euler step of it.
         """
         return self._law(obs, st, sc, cfg, None)

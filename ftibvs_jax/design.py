@@ -13,7 +13,7 @@ the feature height h, the desired pixel (m_d, n_d), beta_inf_m, beta_inf_n and e
   n < n0, so the usable box ends at n_max = min(image height, n0);
 * beta(0), the widest tube that satisfies (29)-(30):
   (m_min - m_d, m_max - m_d, n_ - n_d, n_max - n_d);
-* the bounds of (31) (lower bounds as positive numbers, DESIGN 6 of docs/design.md)
+* the bounds of (31) (lower bounds as positive numbers, design §7)
   and the admissible interval [-lower - eps, upper + eps] of each beta_*;
 * Assumption 3 at t = 0 for given initial poses (and obstacles): feature in front
   of the camera, pixel in the box (10), e(0) inside beta(0) (14), no collision, no

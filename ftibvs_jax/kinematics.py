@@ -1,4 +1,4 @@
-"""Unicycle kinematics (1)-(3), the RK4 step with held inputs (DESIGN 5), and the stage
+"""Unicycle kinematics (1)-(3), the RK4 step with held inputs (design §5), and the stage
 helpers of the continuous-time RK4 (inputs evaluated at every stage).
 
 A pose is carried as (x, y, theta, cos theta, sin theta): the (cos, sin) pair is
@@ -87,7 +87,7 @@ def rk4_leader(p: Pose, leader: Leader, t, dt) -> Pose:
 
 
 # --------------------------------------------------------------------------- continuous-time RK4
-# The continuous-time mode (DESIGN 5) evaluates the inputs at every RK4 stage from the
+# The continuous-time mode (design §5) evaluates the inputs at every RK4 stage from the
 # stage state itself, so the stage inputs are not known in advance: the step is built
 # stage by stage from the rates k_i = (v_i cos th_i, v_i sin th_i, omega_i).
 

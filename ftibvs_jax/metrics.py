@@ -5,7 +5,7 @@ Every table of the project (``summary.json``, a sweep's ``results.csv``, the tun
 results, the falsification summaries) names its numbers from here, so a metric is
 changed in one place.
 
-Margins (DESIGN 4; positive = safe), in ``MARGIN_NAMES`` order, which is the order of
+Margins (design §6; positive = safe), in ``MARGIN_NAMES`` order, which is the order of
 ``Running.mins`` and of the margins ``sim`` computes at each instant:
 
   boundary   min_s min(e_s - beta_sL, beta_sH - e_s) (px): distance to the tube (14)
@@ -204,7 +204,7 @@ BARRIER_X0 = 0.1     # offset of the soft barrier: phi(0) = -log(1 - e^-0.1) = 2
 
 
 def barrier(run, x0: float = BARRIER_X0):
-    """[...] soft log-barrier of a rollout's margins (DESIGN 8): sum_k phi(x_k),
+    """[...] soft log-barrier of a rollout's margins (design §8): sum_k phi(x_k),
     phi(x) = -log(1 - exp(-(x + x0))), over the five normalised minimum margins x_k
     (``normalised_margins``; x = 0 for every margin of a scenario with no ok instant).
 

@@ -98,7 +98,7 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
     least d_j is selected; with none, f_j = 0 and T_j = 0 (never 0 * inf).
 
     ``tau`` (m, static): 0 is the paper's hard argmin above. ``tau > 0`` is the
-    differentiable surrogate's soft selection (``soft_select``, DESIGN 8; window rule
+    differentiable surrogate's soft selection (``soft_select``, design §8; window rule
     only): the selected readings and f_j are softmin-weighted averages over the side's
     candidates, tending to the hard choice as tau -> 0.
     """
@@ -168,7 +168,7 @@ def soft_order(d, tau: float):
 
 
 def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
-    """Soft selection of one side's obstacle (the surrogate, DESIGN 8): (f, readings, idx).
+    """Soft selection of one side's obstacle (the surrogate, design §8): (f, readings, idx).
 
     The hard rule picks, among the side's candidates, the one with the least d_j. Its
     soft version gives obstacle j the weight

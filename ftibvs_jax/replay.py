@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 
-# Human-readable cause of each non-ok status (DESIGN 4).
+# Human-readable cause of each non-ok status (design §6).
 EVENT_CAUSES = {
     "behind": "feature point behind the camera",
     "fov": "feature point left the FOV box (10)",

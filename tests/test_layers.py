@@ -4,12 +4,12 @@ but for the shared spec language, no cycles between siblings) and no import cycl
 any two modules of the four packages, counting the imports inside functions (an AST walk:
 an in-function import hides a cycle from Python's import machinery, not from this)."""
 import ast
+import importlib.util
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("ftibvs_jax", "sweeps", "tuning", "falsify")
@@ -104,7 +104,7 @@ def test_the_cycle_check_sees_an_in_function_import(tmp_path):
 def _lint(root: Path) -> subprocess.CompletedProcess:
     """``lint-imports`` (no cache folder written) on the tree at ``root``, in a fresh process
     whose first path entry is ``root``."""
-    pytest.importorskip("importlinter", reason="import-linter (the test extra) is not installed")
+    assert importlib.util.find_spec("importlinter"), "import-linter is missing: pip install -e '.[test]'"
     script = ("import sys; sys.path.insert(0, '.'); from importlinter.cli import lint_imports; "
               "sys.exit(lint_imports(config_filename='pyproject.toml', no_cache=True, no_logo=True))")
     return subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, timeout=300)

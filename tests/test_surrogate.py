@@ -1,4 +1,4 @@
-"""The differentiable surrogate (DESIGN 8, issue 14): soft obstacle selection
+"""The differentiable surrogate (design §8, issue 14): soft obstacle selection
 (``sim.select_tau``), sig smoothing (``sim.smooth_sig``) and the soft barrier metric.
 
 Cheap by construction: short horizons, one compiled program per static config, shared

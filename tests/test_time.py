@@ -1,5 +1,5 @@
 """Time: durations are whole control periods (refused otherwise, nearest values named),
-the final instant t = T is returned, and the continuous-time mode (DESIGN 5): it matches
+the final instant t = T is returned, and the continuous-time mode (design §5): it matches
 an independent float64 NumPy RK4 of the closed loop, the sampled-data loop converges to
 it at first order in T_c, events are checked at every RK4 step, gradients are finite.
 

@@ -10,7 +10,7 @@ Python API::
     tables = evaluate(prob, {"paper": prob.theta0, "gradient": res["best_theta"]})
 
 or the whole pipeline: ``tuning.cli.run(CONFIG, OUT)`` / ``ftibvs-tune CONFIG --out OUT``.
-optax is imported here (tuning only, DESIGN 1); matplotlib only inside the figure
+optax is imported here (tuning only, design §2); matplotlib only inside the figure
 functions; pycma (``cma``) only inside ``run_cmaes``.
 """
 from .objective import Objective, Weights, make_weights, value_and_grad

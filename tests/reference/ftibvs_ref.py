@@ -3,7 +3,7 @@
 Paper: S.-L. Dai, J. Liang, K. Lu, X. Jin, "Adaptive Image-Based Moving-Target Tracking Control
 of Wheeled Mobile Robots With Visibility Maintenance and Obstacle Avoidance", IEEE TCST 2024.
 Equation numbers below are the paper's. Conventions, discretisation and events follow
-DESIGN.md sections 2-5.
+docs/design.md §4-7.
 
 This module is a test oracle: it is written for clarity, one scenario at a time, in plain
 float64. ``BatchStepper`` is a second, vectorised code path (a batch axis B, NumPy masks)
@@ -26,7 +26,7 @@ import numpy as np
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "ftibvs_jax" / "scenarios"
 
-# Status codes (DESIGN.md 4). Checks 1..6 are made in this order; the first that holds wins.
+# Status codes (design §6). Checks 1..6 are made in this order; the first that holds wins.
 OK, BEHIND, FOV, BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, OCCLUSION, NONFINITE = range(8)
 STATUS_NAMES = {
     OK: "ok",
@@ -481,7 +481,7 @@ def rk4_leader_step(sc, pose, tau, dt):
 
 
 # ----------------------------------------------------------------------------------------------
-# Events (DESIGN.md 4) and simulation (DESIGN.md 3)
+# Events (design §6) and simulation (design §5)
 # ----------------------------------------------------------------------------------------------
 def check_events(sc, leader_pose, follower_pose, beta) -> int:
     """Status code 0..6 for the state (checks 1..6 in order; the first that holds wins)."""
@@ -507,7 +507,7 @@ def check_events(sc, leader_pose, follower_pose, beta) -> int:
 
 
 def simulate(sc, duration=None, dt=None, control_period=None) -> dict:
-    """Closed loop of DESIGN.md 3-4 for one scenario.
+    """Closed loop of design §5-6 for one scenario.
 
     Returns arrays over the K control instants: t[K], leader[K,3], follower[K,3], pixel[K,2],
     error[K,2], beta[K,4], control[K,2], h_hat[K], vartheta_hat[K], status[K]; plus

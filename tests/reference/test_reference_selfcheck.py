@@ -67,7 +67,7 @@ def test_g_and_f_values():
     assert R.f(2.5, 2.0, 1.0) == pytest.approx(0.5, abs=1e-15)
     e4, e43 = math.exp(-4.0), math.exp(-4.0 / 3.0)
     assert R.f(0.25, 0.0, 1.0) == pytest.approx(e4 / (e4 + e43), rel=1e-14)
-    # the delta_d = 5 remark of DESIGN.md 6: f12 with a single active obstacle
+    # the delta_d = 5 remark of design §7: f12 with a single active obstacle
     e1, e25 = math.exp(-1.0), math.exp(-0.25)
     assert R.f(1.0, 0.0, 5.0) + R.f(-1.0, 0.0, 5.0) == pytest.approx(e1 / (e1 + e25), rel=1e-14)
 

@@ -18,7 +18,7 @@ import pytest
 
 import ftibvs_jax as fj
 from sweeps import load_spec, sample_vary
-from ftibvs_jax.study import leader_path
+from ftibvs_jax.assumption1 import leader_path
 from sweeps import broadcast_scenario
 from sweeps.build import build_sweep, check_leaves
 

@@ -247,8 +247,8 @@ def main(argv=None) -> int:
     c.add_argument("--duration", type=float, help="simulated time (s)")
     add_figure_args(c)
     c.set_defaults(fn=cmd_compare)
-    from ftibvs_jax import design  # `ftibvs design` (boundary design, eq. (31) inverted)
-    design.add_parser(sub)
+    from ftibvs_jax import design_cli  # `ftibvs design` (boundary design, eq. (31) inverted)
+    design_cli.add_parser(sub)
     args = p.parse_args(argv)
 
     use_figure_args(args)

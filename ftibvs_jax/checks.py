@@ -69,7 +69,7 @@ def boolean(name: str, v) -> bool:
 
 
 def number(where: str, v, lo=None, hi=None, integer: bool = False, strict: bool = False,
-                 strict_hi: bool = False, note: str = ""):
+           strict_hi: bool = False, note: str = ""):
     """``v`` if it is a finite number (an integer if ``integer``; booleans and strings are
     not numbers) within [lo, hi] (open where ``strict``/``strict_hi``); else ValueError
     naming ``where`` and the allowed range."""

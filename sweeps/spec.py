@@ -2,8 +2,8 @@
 into a ``SweepSpec``: a base scenario, distributions over its leaves (``[vary]``,
 sweeps/sampling.py) and the perturbation models (calibration error, sensor noise,
 actuator limits, static control period / delay groups, random obstacle fields);
-``build.build_sweep(spec)`` samples every scenario (sweeps/build.py imports this module). Every key is checked
-eagerly: ValueError naming the key and the allowed values.
+``build.build_sweep(spec)`` samples every scenario (sweeps/build.py imports this module).
+Every key is checked eagerly: ValueError naming the key and the allowed values.
 """
 from __future__ import annotations
 

@@ -74,8 +74,8 @@ def resolve_path(value, source, key: str = "base") -> str:
     ValueError names ``key`` and the rule; it never shows anything read from the named file.
     """
     if not isinstance(value, str) or not value:
-        raise ValueError(f"{key} must be a shipped scenario name ({', '.join(SCENARIO_NAMES)}) or a relative path to a "
-                         f".toml scenario file, got {type(value).__name__}")
+        raise ValueError(f"{key} must be a shipped scenario name ({', '.join(SCENARIO_NAMES)}) or a relative "
+                         f"path to a .toml scenario file, got {type(value).__name__}")
     if value in SCENARIO_NAMES or source is None:
         return value
     folder = Path(source).parent

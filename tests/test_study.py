@@ -199,3 +199,24 @@ def test_rollout_progress_reports_the_end_and_changes_nothing(capsys):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)
     fj.simulate_batch(fj.stack([sc, sc]), cfg.replace(progress=True, record_every=0))
     assert "[ftibvs] 500/500 instants (100.0%)" in capsys.readouterr().err
+
+
+def test_rollout_takes_its_progress_reporter_from_the_caller(capsys):
+    """The model prints nothing itself: ``rollout(progress=factory)`` calls the factory once
+    with (K, T_c) when traced and its reporter with the instants done; SimConfig.progress
+    alone does nothing at this floor (the public API turns it into the toolbox's line)."""
+    import jax
+
+    import ftibvs_jax as fj
+    sc, cfg, _ = fj.load("case1")
+    cfg = cfg.replace(duration=0.5, record_every=0, progress=True)
+    seen = []
+
+    def factory(K, control_period):
+        seen.append((K, control_period))
+        return lambda k: seen.append(int(k))
+    jax.block_until_ready(fj.rollout(sc, cfg, progress=factory))
+    jax.block_until_ready(fj.rollout(sc, cfg))
+    jax.effects_barrier()
+    assert seen[0] == (cfg.n_control, cfg.control_period) and seen[-1] == cfg.n_control
+    assert capsys.readouterr().err == ""

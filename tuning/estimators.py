@@ -81,7 +81,10 @@ def per_scenario(obj, mode: str = "reverse"):
         if mode == "reverse":
             (c, info), g = jax.value_and_grad(f, has_aux=True)(theta)
         elif mode == "forward":
-            g, (c, info) = jax.jacfwd(lambda th: (f(th)[0], f(th)), has_aux=True)(theta)
+            def with_aux(th):
+                r = f(th)
+                return r[0], r
+            g, (c, info) = jax.jacfwd(with_aux, has_aux=True)(theta)
         else:
             raise ValueError(f"optimizer.grad_mode must be 'reverse' or 'forward', got {mode!r}")
         return c, info, g

@@ -47,7 +47,7 @@ def test_total_error_transform_matches_numpy_and_its_partials(e):
 
 def _case2(**kw):
     sc, cfg, _ = fj.load("case2")
-    return sc, cfg.replace(duration=6.0, dt=0.01, control_period=0.01, record_every=0, **kw)
+    return sc, cfg.replace(**{"duration": 3.5, "dt": 0.01, "control_period": 0.01, "record_every": 0, **kw})
 
 
 def test_training_rollout_without_events_is_the_exact_law():
@@ -61,8 +61,9 @@ def test_training_rollout_without_events_is_the_exact_law():
 
 @pytest.fixture(scope="module")
 def failing():
-    """Case II with a leader 3x faster: the exact law ends 'boundary' at 3.33 s."""
-    sc, cfg = _case2()
+    """Case II with a leader 3x faster: the exact law ends 'boundary' at 3.33 s, the training
+    mode's first event is 'occlusion' at 3.99 s (of 4.5)."""
+    sc, cfg = _case2(duration=4.5)
     return sc.replace(leader=sc.leader.replace(v=sc.leader.v * 3)), cfg
 
 
@@ -88,10 +89,9 @@ def test_training_gradient_is_finite_after_an_event_and_exact_before(failing):
         st, run, _ = fj.rollout(s.replace(gains=s.gains.replace(K1=s.gains.K1 * k1)), c)
         return jnp.sum(run.ints[:4]) + jnp.sum(run.ints[8:])
 
-    g = jax.jit(jax.grad(cost), static_argnums=2)
+    g = jax.jit(jax.jacfwd(cost), static_argnums=2)      # (forward mode: one parameter, cheaper to compile)
     assert np.isfinite(float(g(1.0, sc, tcfg)))
-    ok, ocfg = _case2()
-    ocfg = ocfg.replace(duration=3.0, training=True)
+    ok, ocfg = _case2(training=True)
     ad = float(g(1.0, ok, ocfg))
     f = jax.jit(cost, static_argnums=2)
     h = 1e-5
@@ -244,7 +244,7 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
         s = sc.replace(leader=sc.leader.replace(v=sc.leader.v * v))
         st, run = fj.rollout(s, cfg.replace(event_time=True))[:2]
         return (run.n_ok - 1 + run.event_frac) * cfg.control_period
-    ad = float(jax.jit(jax.grad(t_event))(1.0))
+    ad = float(jax.jit(jax.jacfwd(t_event))(1.0))
     f = jax.jit(t_event)
     fd = lambda h: (float(f(1.0 + h)) - float(f(1.0 - h))) / (2 * h)
     assert ad != 0.0 and ad == pytest.approx(fd(1e-8), rel=1e-4)

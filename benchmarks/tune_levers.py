@@ -1,5 +1,5 @@
 """The levers of gradient tuning among obstacles, measured alone and together on the same
-seeds (issue 19; docs/tuning.md "Levers"). Prints a table by lever and seed.
+seeds (issue 19; docs/tutorial-tuning.md §7). Prints a table by lever and seed.
 
     python benchmarks/tune_levers.py [--config obstacles_soft] [--seeds 0 1 2] [--levers NAME ...]
         [--budget ROLLOUTS] [--out DIR]

@@ -62,7 +62,7 @@ class SimConfig:
         step dt (design §5). Needs control_period = dt (events, metrics and the record
         then run at every RK4 step), delay = 0 and noise = false.
       training: the unfrozen training rollout of gradient tuning and falsification
-        (docs/design.md, "Training mode"): an event is recorded (status, event_time) but
+        (design §8): an event is recorded (status, event_time) but
         the scenario keeps integrating; the law is made total (the barrier transform (32)
         continued linearly just inside its domain, the depth clamped in front of the
         camera, the obstacle distances of the T_j terms floored) and the smooth penalties

@@ -82,7 +82,7 @@ class FTState:
 
 
 # Training mode (SimConfig.training): the barrier transform's distances to the boundaries are
-# continued linearly below this fraction of the tube's width (docs/design.md "Training mode").
+# continued linearly below this fraction of the tube's width (design §8).
 TRAIN_CLAMP = 1e-3
 
 

@@ -1,18 +1,18 @@
 """Closed-loop rollout: SimState, sensing, events, one control step, lax.scan.
 
-Discretisation (DESIGN 5): at each control instant t_k = k T_c the sensors are
+Discretisation (design §5): at each control instant t_k = k T_c the sensors are
 read from the true state, the controller computes (v_f, omega_f) and its
 internal rates, the inputs are held while both unicycles take S = T_c/dt RK4
 steps (leader schedule at the stage times), and the controller's internal state
 takes one Euler step of T_c. With ``SimConfig.continuous`` (T_c = dt) the plant and
 the internal state instead take one joint RK4 step with the sensors read and the law
 evaluated at every stage (``_rk4_closed_loop``): the paper's continuous-time loop.
-Events (DESIGN 4) freeze a scenario at the first one; a frozen or failing scenario
+Events (design §6) freeze a scenario at the first one; a frozen or failing scenario
 feeds the controller its (valid) initial observation instead of its own, so no NaN/inf
 is ever computed, in values or in gradients, and the rest of a batch is untouched.
 
 XLA:CPU rules (issue 10; found with ``benchmarks/hlo_fusions.py`` and
-``../shared/tools/xla_cpu_profile.py``, guarded by tests/test_core_compiled.py). A vmapped
+a per-kernel XLA:CPU profiler, guarded by tests/test_core_compiled.py). A vmapped
 step is a few hundred elementwise loop kernels over the batch; each is fast (vectorised
 over B) only if it is a plain loop, and the step is only as fast as the total work of all
 kernels. Three things broke that, and the step is written so they cannot happen:
@@ -55,7 +55,7 @@ from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, MARGIN_SCALES, PENALTY_
 from .obstacles import Lidar, lidar
 from .params import Scenario
 
-# Status codes (DESIGN 4), in the order they are checked.
+# Status codes (design §6), in the order they are checked.
 OK, BEHIND, FOV, BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, OCCLUSION, NONFINITE, CONTROL_RANGE_CODE = range(9)
 STATUS_NAMES = ("ok", "behind", "fov", "boundary", "collision_leader", "collision_obstacle",
                 "occlusion", "nonfinite", "control_range")
@@ -63,7 +63,7 @@ STATUS_NAMES = ("ok", "behind", "fov", "boundary", "collision_leader", "collisio
 # beyond it means the sampled-data loop has diverged (status "control_range"). Actuator
 # limits (Robots.v_max, omega_max) clip commands inside it.
 CONTROL_RANGE = (1.0e3, 1.0e3)
-# Training mode (SimConfig.training, docs/design.md "Training mode"): the depth used by the
+# Training mode (SimConfig.training, design §8): the depth used by the
 # projection is at least TRAIN_DEPTH_MIN (m); the smooth penalties exp(-margin / scale) see
 # margins down to -TRAIN_PEN_FLOOR scales (e^5 = 148 times the penalty at the event), so a
 # failed scenario still has a slope towards safety but no single scenario's cost explodes.
@@ -211,7 +211,7 @@ def _margins(tr: Truth, beta, sc: Scenario):
 
 
 def _event(tr: Truth, margins):
-    """First event code at this instant (0 = none), checked in DESIGN 4's order."""
+    """First event code at this instant (0 = none), checked in design §6's order."""
     mb, mf, ml, mo, mocc = margins
     conds = [tr.x_pf <= 0, mf < 0, ~(mb > 0), ml < 0, mo < 0, mocc <= 0]
     code = jnp.asarray(0, jnp.int32)
@@ -255,12 +255,12 @@ def controller_rates(controller, obs, internal, sc: Scenario, cfg: SimConfig):
 
 
 def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfig, controller, ref):
-    """One RK4 step of length dt of the continuous-time closed loop (DESIGN 5): leader,
+    """One RK4 step of length dt of the continuous-time closed loop (design §5): leader,
     follower and the controller's internal state advance jointly, the sensors are read
     and the law (controller_rates) evaluated at every stage.
 
     stage1: (v_f, omega_f, internal rate) at t_k (already clipped; zero where ``bad``).
-    An event (DESIGN 4), a non-finite value or a command beyond CONTROL_RANGE at stage
+    An event (design §6), a non-finite value or a command beyond CONTROL_RANGE at stage
     2, 3 or 4 is returned as the step's event code (0 = none); the caller then ends the
     scenario at t_k. A bad stage feeds the controller ``ref`` (no NaN in gradients).
 
@@ -557,7 +557,7 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     none), status [R] (after the check at t_k). Row r is the instant t = r * record_every
     * T_c; the last row is an instant before t = T (the state at t = T is the final
     SimState, as a row: ``final_instant``). With ``cfg.continuous`` an instant is one RK4
-    step dt (= T_c) of the continuous-time loop (DESIGN 5).
+    step dt (= T_c) of the continuous-time loop (design §5).
 
     progress: None, or a reporter factory ``progress(K, T_c) -> report``, called once when
     the rollout is traced; ``report(k)`` runs on the host (``jax.debug.callback``) on about

@@ -249,5 +249,5 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     fd = lambda h: (float(f(1.0 + h)) - float(f(1.0 - h))) / (2 * h)
     assert ad != 0.0 and ad == pytest.approx(fd(1e-8), rel=1e-4)
     # ... and only locally: at h = 1e-3 the event time moves 60x less than the derivative
-    # says (the rough landscape of docs/tuning.md; measured: AD 2112 s, FD(1e-3) 31.5 s)
+    # says (the rough landscape of design §8; measured: AD 2112 s, FD(1e-3) 31.5 s)
     assert abs(fd(1e-3)) < 0.1 * abs(ad)

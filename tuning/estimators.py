@@ -3,7 +3,7 @@
 The batch loss is the mean of per-scenario costs c_i(theta). Its plain gradient, the mean of
 the per-scenario gradients g_i, is dominated among obstacles by the few scenarios whose
 gradient explodes (a selection flip, the stiff barrier (32) just before an event): measured
-per-scenario norms span 1e-2 .. 1e5 on ``obstacles_soft`` (docs/tuning.md). An ``Estimator``
+per-scenario norms span 1e-2 .. 1e5 on ``obstacles_soft`` (docs/tutorial-tuning.md §7). An ``Estimator``
 (static, hashable: part of the compiled step's key) says how the g_i are combined:
 
   mean       (1/n) sum g_i                     (the plain batch gradient)

@@ -67,7 +67,7 @@ def make_weights(d: dict | None, normalise: bool = True) -> Weights:
     return Weights(vals, float(d.get("fail", 10.0)), bool(normalise))
 
 
-# Training mode's failure term (docs/tuning.md "Training mode"): a softplus hinge of the soft
+# Training mode's failure term (design §8): a softplus hinge of the soft
 # margin m (normalised units) below HINGE_M0, with width HINGE_T: ~0 for a safe run (m ~ 1),
 # ~ -m for a failed one, so w_fail pays in proportion to how far the run went past its limits.
 HINGE_M0, HINGE_T = 0.5, 0.25

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -336,9 +337,22 @@ def test_ctrl_c_mid_run_exits_130_not_a_crash(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "ftibvs_jax.cli", "simulate", "case2", "--duration", "600",
                           "--out", str(tmp_path / "s")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)                           # compiled and running (600 s simulated: ~5 s more)
+    # wait for the event, not for a time: the first progress line says it is compiled and
+    # running (a fixed 4 s sleep sent the signal during the import on a loaded machine)
+    chunks, seen = [], threading.Event()
+
+    def read():
+        for ch in iter(lambda: p.stderr.read(1), ""):
+            chunks.append(ch)
+            if not seen.is_set() and "s simulated" in "".join(chunks[-64:]):
+                seen.set()
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    assert seen.wait(timeout=300), "".join(chunks)[-2000:]
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    p.wait(timeout=120)
+    t.join(timeout=30)
+    err = "".join(chunks)
     assert p.returncode == 130, (p.returncode, err[-2000:])
     assert err.count("ftibvs: interrupted (this command does not resume)") == 1 and "Fatal" not in err
 

@@ -198,7 +198,7 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     history and the rollout accounting. ``max_iters`` overrides optimizer.iters;
     ``stop_after`` stops (as if killed) after that many iterations of this call.
 
-    With a surrogate (``[surrogate]`` / ``[continuation]``, tuning.continuation) the
+    With a surrogate (``[surrogate]`` / ``[continuation]``, ftibvs_jax.continuation) the
     gradient step runs the surrogate of the iteration's stage and every iterate is
     re-simulated with the exact law on the training batch (B more counted rollouts per
     iteration): the logged ``loss``, ``n_fail`` and the best iterate are the exact law's

@@ -1,5 +1,5 @@
 """The levers of gradient tuning among obstacles, measured alone and together on the same
-seeds (issue 19; docs/tutorial-tuning.md §7). Prints a table by lever and seed.
+seeds (issue 19; docs/tuning.md "Levers"). Prints a table by lever and seed.
 
     python benchmarks/tune_levers.py [--config obstacles_soft] [--seeds 0 1 2] [--levers NAME ...]
         [--budget ROLLOUTS] [--out DIR]
@@ -54,6 +54,17 @@ LEVERS = {
     "event+clip": ({"event_time": True}, {"estimator": "clip"}, {}),
     "event+soft+clip": ({"event_time": True, **SOFT}, {"estimator": "clip"}, {}),
     "event+soft+alpha": ({"event_time": True, **SOFT}, {"estimator": "clip", "zo_directions": 4}, {}),
+    "clip-lr0.3": (SOFT, {"estimator": "clip"}, {"lr": 0.3}),
+    "zo-lr0.3": (EXACT_SURROGATE, {"zo_directions": 4, "mix": "zo"}, {"lr": 0.3}),
+    "alpha-soft-lr0.3": (SOFT, {"estimator": "clip", "zo_directions": 4}, {"lr": 0.3}),
+    "exact-clip-lr0.3": (EXACT_SURROGATE, {"estimator": "clip"}, {"lr": 0.3}),
+    "baseline-lr0.3": (SOFT, {}, {"lr": 0.3}),
+    "clip-lr0.5": (SOFT, {"estimator": "clip"}, {"lr": 0.5}),
+    "st-clip-lr0.3": ({**SOFT, "straight_through": True}, {"estimator": "clip"}, {"lr": 0.3}),
+    "train-clip-lr0.3": ({"training": True}, {"estimator": "clip"}, {"lr": 0.3}),
+    "zo-lr0.5": (EXACT_SURROGATE, {"zo_directions": 4, "mix": "zo"}, {"lr": 0.5}),
+    "zo8-lr0.3": (EXACT_SURROGATE, {"zo_directions": 8, "mix": "zo"}, {"lr": 0.3}),
+    "zo-soft-lr0.3": (SOFT, {"zo_directions": 4, "mix": "zo", "zo_law": "exact"}, {"lr": 0.3}),
     "st+train+clip": ({"training": True, **SOFT, "straight_through": True}, {"estimator": "clip"}, {}),
 }
 
@@ -92,7 +103,10 @@ def main(argv=None):
     ap.add_argument("--cma-factor", type=float, default=3.0)
     ap.add_argument("--ratio", type=float, default=7.0, help="rollouts a gradient step is counted as, / B")
     ap.add_argument("--out", default="levers_out")
+    ap.add_argument("--table", action="store_true", help="only print the table of DIR/levers.jsonl")
     a = ap.parse_args(argv)
+    if a.table:
+        return table(Path(a.out) / "levers.jsonl")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "levers.jsonl"
@@ -155,6 +169,9 @@ def main(argv=None):
 
 def table(log: Path):
     rows = [json.loads(x) for x in log.read_text().splitlines()]
+    # CMA-ES's best-so-far at the gradient's budget, as a row of its own
+    rows += [dict(r, lever="cma-es at the gradient's budget", train_best=r["best_at_grad_budget"])
+             for r in rows if r["lever"] == "cma-es" and r.get("best_at_grad_budget") is not None]
     levers = list(dict.fromkeys(r["lever"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
     print("\n| lever | " + " | ".join(f"seed {s}: train best / held loss / held fail" for s in seeds) + " | mean held loss | mean held fail |")
@@ -167,10 +184,14 @@ def table(log: Path):
                 cells.append("-")
                 continue
             r = r[-1]
+            if r["lever"].startswith("cma-es at"):
+                cells.append(f"{r['train_best']:.3f} / - / -")
+                continue
             cells.append(f"{r['train_best']:.3f} / {r['held_loss']:.3f} / {100 * r['held_fail']:.1f}%")
             hl.append(r["held_loss"])
             hf.append(r["held_fail"])
-        print(f"| {lv} | " + " | ".join(cells) + f" | {np.mean(hl):.3f} | {100 * np.mean(hf):.1f}% |")
+        mean = (f"{np.mean(hl):.3f} | {100 * np.mean(hf):.1f}%" if hl else "- | -")
+        print(f"| {lv} | " + " | ".join(cells) + f" | {mean} |")
 
 
 if __name__ == "__main__":

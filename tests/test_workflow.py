@@ -415,7 +415,8 @@ def test_tune_run_labels_initial_writes_tuned_scenario_and_notes_resume(tmp_path
     best = np.log([6.0])
     fake = {"best_theta": best, "best_gains": {"K1[0]": 6.0}, "initial_gains": {"K1[0]": 3.0}, "best_loss": 0.5,
             "history": {"loss": np.asarray([1.0, 0.5]), "rollouts": np.asarray([2.0, 4.0])}, "rollouts": 4.0,
-            "cost": {"ratio": 2.0, "grad_s": 0.1, "forward_s": 0.05}}
+            "cost": {"ratio": 2.0, "grad_s": 0.1, "forward_s": 0.05, "measured_ratio": 2.0},
+            "estimator": "mean", "surrogate": "exact law"}
     row = {c: 1.0 for c in emod.COLUMNS} | {"n": 1, "failures": {}}
     monkeypatch.setattr(pmod, "build_problem", lambda c: Prob())
     monkeypatch.setattr(tmod, "train", lambda *a, **k: fake)
@@ -428,6 +429,7 @@ def test_tune_run_labels_initial_writes_tuned_scenario_and_notes_resume(tmp_path
     assert notes == [f"ftibvs-tune: resuming {out} at iteration 2 of 4 (checkpoint.npz)"]
     md = (out / "results.md").read_text()
     assert "| parameter | initial | gradient |" in md and "| initial |" in md and "| paper" not in md
+    assert "Estimator: mean. Law of the gradient's rollouts: exact law." in md
     assert res["initial_gains"] == {"K1[0]": 3.0} and res["tuned_scenarios"] == ["tuned_scenario.toml"]
     assert res["provenance"]["config"]["name"] == "stub" and res["provenance"]["seeds"]["cmaes"] == 0
     tuned, _, _ = fj.load(out / "tuned_scenario.toml")

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import os
 import shlex
+import signal
 import sys
+import threading
 
 from .provenance import version_string
 
@@ -72,10 +74,8 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
     Returns the exit code: body's, 2 for ``errors``, 130 for Ctrl-C.
     """
     out = sys.stderr if stream is None else stream
-    try:
-        rc = body()
-        return 0 if rc is None else int(rc)
-    except KeyboardInterrupt:
+
+    def interrupted():
         if getattr(out, "isatty", lambda: False)():
             out.write("\n")                 # end a progress line rewritten in place
         print(interrupted_message(prog, argv, resumable), file=out, flush=True)
@@ -84,6 +84,21 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
                 f.flush()
             os._exit(INTERRUPTED)
         return INTERRUPTED
+
+    # A console run leaves from the SIGINT handler itself: the default handler's
+    # KeyboardInterrupt can be raised inside a callback that swallows it (seen: "Exception
+    # ignored in: <function _xla_gc_callback>", then the run went on to exit 0).
+    old = None
+    if argv is None and threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGINT, lambda *_: interrupted())
+    try:
+        rc = body()
+        return 0 if rc is None else int(rc)
+    except KeyboardInterrupt:
+        return interrupted()
     except errors as exc:
         print(f"{prog + ': error: ' if error_prefix is None else error_prefix}{exc}", file=out, flush=True)
         return 2
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)

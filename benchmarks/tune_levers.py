@@ -65,6 +65,7 @@ LEVERS = {
     "zo-lr0.5": (EXACT_SURROGATE, {"zo_directions": 4, "mix": "zo"}, {"lr": 0.5}),
     "zo8-lr0.3": (EXACT_SURROGATE, {"zo_directions": 8, "mix": "zo"}, {"lr": 0.3}),
     "zo-soft-lr0.3": (SOFT, {"zo_directions": 4, "mix": "zo", "zo_law": "exact"}, {"lr": 0.3}),
+    "clip+zo-fixed-lr0.3": (SOFT, {"estimator": "clip", "zo_directions": 4, "mix": "fixed", "alpha": 0.5}, {"lr": 0.3}),
     "st+train+clip": ({"training": True, **SOFT, "straight_through": True}, {"estimator": "clip"}, {}),
 }
 

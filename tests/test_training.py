@@ -185,6 +185,12 @@ def test_zeroth_order_recovers_a_quadratic_gradient_and_alpha_mixes():
     assert float(alpha) == pytest.approx(float(v_zo / (v_fo + v_zo)), rel=1e-12)
     _, alpha_b = E.mix(G.mean(0) + 100.0, G, m, g, Z, m, est)
     assert float(alpha_b) == 0.0
+    # fixed: alpha g_FO (scaled to |g_ZO|) + (1 - alpha) g_ZO
+    fixed = dataclasses.replace(est, mix="fixed", alpha=0.25)
+    g_fix, a = E.mix(10.0 * G.mean(0), G, m, g, Z, m, fixed)
+    gf = np.asarray(G.mean(0))
+    want = 0.25 * gf / np.linalg.norm(gf) * np.linalg.norm(np.asarray(g)) + 0.75 * np.asarray(g)
+    np.testing.assert_allclose(np.asarray(g_fix), want, rtol=1e-12)
 
 
 def test_fd_agreement_is_zero_for_a_consistent_gradient_and_large_for_a_wrong_one():

@@ -23,7 +23,7 @@ PARAM_KEYS = {"tune", "transform", "bounds"}
 OPT_KEYS = {"name", "lr", "schedule", "clip", "iters", "grad_mode", "checkpoint_every",
             "warmup", "decay", "weight_decay", "momentum", "progress", "cost_ratio"}
 GRADIENT_KEYS = {"estimator", "clip_factor", "groups", "zo_directions", "zo_sigma", "zo_law", "mix", "bias_k",
-                 "fd_scenarios", "fd_step", "seed"}
+                 "alpha", "fd_scenarios", "fd_step", "seed"}
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "lion", "adabelief")
 SCHEDULES = ("constant", "cosine", "warmup_cosine", "exponential")
 CMA_KEYS = {"enabled", "sigma0", "popsize", "budget_factor", "seed", "max_generations"}
@@ -177,6 +177,7 @@ def _check_gradient(cfg: TuneConfig):
     for k in ("clip_factor", "zo_sigma", "bias_k", "fd_step"):
         check_number(f"gradient.{k}", g[k], lo=0.0, strict=True)
     check_number("gradient.groups", g["groups"], lo=1, hi=1024, integer=True)
+    check_number("gradient.alpha", g["alpha"], lo=0.0, hi=1.0, note=" (mix = \"fixed\": the first-order weight)")
     check_number("gradient.zo_directions", g["zo_directions"], lo=0, hi=1024, integer=True,
                  note=" (antithetic pairs per step; 0 = first order only)")
     check_number("gradient.fd_scenarios", g["fd_scenarios"], lo=0, hi=1024, integer=True)

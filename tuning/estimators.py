@@ -23,7 +23,9 @@ estimator of Suh, Simchowitz, Zhang and Tedrake (ICML 2022): alpha g_FO + (1 - a
 alpha = var_ZO / (var_FO + var_ZO) (the empirical variances of the two batch means), and
 alpha = 0 when the two disagree by more than ``bias_k`` standard errors (the first-order
 gradient is then biased: an event or a flip the surrogate smooths wrongly). ``mix = "zo"``
-uses the zeroth-order estimate alone.
+uses the zeroth-order estimate alone; ``mix = "fixed"`` is alpha g_FO + (1 - alpha) g_ZO with
+a fixed ``alpha``, g_FO first scaled to the zeroth-order estimate's norm (the two then vote
+with the weights given, whatever the first-order scale).
 
 Health (always reported): per-scenario norms (median, max), ``dominance`` (the smallest
 fraction of the batch whose norms make up half of the total), the masked count, and the
@@ -39,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 ESTIMATORS = ("mean", "clip", "normalise", "log", "median_of_means")
-MIXES = ("alpha", "zo")
+MIXES = ("alpha", "zo", "fixed")
 ZO_LAWS = ("exact", "train")
 HEALTH_KEYS = ("g_med", "g_max", "dominance", "n_masked", "fd_rel", "alpha", "g_zo_norm")
 
@@ -55,6 +57,7 @@ class Estimator:
     zo_law: str = "exact"
     mix: str = "alpha"
     bias_k: float = 3.0
+    alpha: float = 0.5
     fd_scenarios: int = 4
     fd_step: float = 1e-3
 
@@ -185,6 +188,12 @@ def mix(g_fo, G_used, mask_fo, g_zo, Z, mask_zo, est: Estimator):
     """(g, alpha): the alpha-order mix of the first-order and zeroth-order estimates."""
     if est.mix == "zo":
         return g_zo, jnp.zeros((), g_fo.dtype)
+    if est.mix == "fixed":      # alpha g_FO + (1 - alpha) g_ZO, each scaled to the ZO estimate's norm
+        n_fo = jnp.sqrt(jnp.sum(g_fo ** 2))
+        n_zo = jnp.sqrt(jnp.sum(g_zo ** 2))
+        g_fo_s = g_fo * n_zo / jnp.maximum(n_fo, jnp.finfo(g_fo.dtype).tiny)
+        a = jnp.asarray(est.alpha, g_fo.dtype)
+        return a * g_fo_s + (1.0 - a) * g_zo, a
     v_fo, v_zo = _var_of_mean(G_used, mask_fo), _var_of_mean(Z, mask_zo)
     alpha = v_zo / jnp.maximum(v_fo + v_zo, jnp.finfo(g_fo.dtype).tiny)
     biased = jnp.sqrt(jnp.sum((g_fo - g_zo) ** 2)) > est.bias_k * jnp.sqrt(v_fo + v_zo)

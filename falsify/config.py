@@ -4,7 +4,6 @@ output settings); every key is checked eagerly (ValueError naming it)."""
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +11,12 @@ import jax
 import numpy as np
 
 import ftibvs_jax as fj
+from ftibvs_jax.checks import number
+from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
-from sweeps import broadcast_number, parse_path
+from sweeps.sampling import broadcast_number, parse_path
+
+from .space import feasibility
 
 # Leaves the search may vary (traced scenario leaves the rollout is differentiable in;
 # leader.t is allowed but its gradient is zero: the schedule is piecewise constant).
@@ -23,7 +26,9 @@ SEARCH_LEAVES = ("robots.follower0", "robots.leader0", "robots.h", "robots.h_hat
 
 TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions", "search",
             "baseline", "output", "surrogate", "continuation"}
-SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "smooth_sig": 0.01, "periods": None,
+# the search's surrogate when a config has no [surrogate] / [continuation] table
+DEFAULT_SURROGATE = {"smooth_sig": 0.01}
+SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
                "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
                "restart": True}
 OBJECTIVES = ("hard", "smooth")
@@ -67,7 +72,6 @@ class FalsifyProblem:
     starts: int
     steps: int
     lr: float
-    smooth_sig: float
     grad_mode: str
     objective: str
     temperature: float
@@ -80,20 +84,17 @@ class FalsifyProblem:
     ratio: float              # 0 = measure
     figures: bool
     max_saved: int
-    continuation: Any = None  # tuning.continuation.Continuation of [surrogate] / [continuation], or None
+    continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation]
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
         metrics-only (confirmation, baseline) or exact with a record (saved failures)."""
-        c = self.cfg.replace(control_period=float(period), progress=False)
+        c = self.cfg.replace(control_period=float(period), progress=False)      # exact (load_config)
         if record:
-            return c.replace(smooth_sig=0.0, record_every=1, checkpoint=False)
-        if smooth:
-            c = c.replace(smooth_sig=0.0, record_every=0, checkpoint=True)
-            if self.continuation is not None:      # the stage-0 surrogate (search.search_config per stage)
-                return self.continuation.config(c, 0)
-            return c.replace(smooth_sig=self.smooth_sig)
-        return c.replace(smooth_sig=0.0, record_every=0, checkpoint=False)
+            return c.replace(record_every=1, checkpoint=False)
+        if smooth:                                 # the stage-0 surrogate (search.search_config per stage)
+            return self.continuation.config(c.replace(record_every=0, checkpoint=True), 0)
+        return c.replace(record_every=0, checkpoint=False)
 
     @property
     def low(self):
@@ -114,13 +115,8 @@ def _table(d, where, defaults):
 
 
 def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-            or (integer and int(v) != v):
-        raise ValueError(f"{where} must be a finite {'integer' if integer else 'number'}, got {v!r}")
-    if lo is not None and (v < lo or (strict_lo and v <= lo)):
-        raise ValueError(f"{where} must be {'>' if strict_lo else '>='} {lo}, got {v!r}")
-    if hi is not None and v > hi:
-        raise ValueError(f"{where} must be <= {hi}, got {v!r}")
+    """``checks.number`` as an int (``integer``) or a float."""
+    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo)
     return int(v) if integer else float(v)
 
 
@@ -190,6 +186,10 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         raise ValueError("[sim] must be a table of SimConfig fields")
     check_keys("[sim]", sim, set(fj.SimConfig.__dataclass_fields__) - {"record_every", "checkpoint", "smooth_sig", "progress"})
     cfg = cfg.replace(**sim)
+    if isinstance(d.get("search"), dict) and "smooth_sig" in d["search"]:
+        raise ValueError(f"search.smooth_sig is no longer read: the search's smoothing is set in one place, "
+                         f"surrogate.smooth_sig (a [surrogate] table: smooth_sig = {d['search']['smooth_sig']!r}, "
+                         f"or {{ start = .., end = .. }} annealed by [continuation])")
     s = _table(d.get("search"), "search", SEARCH_KEYS)
     a = _table(d.get("assumptions"), "assumptions", ASSUMPTION_KEYS)
     bl = _table(d.get("baseline"), "baseline", BASELINE_KEYS)
@@ -213,22 +213,17 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     if not isinstance(s["restart"], bool) or not isinstance(bl["enabled"], bool) or not isinstance(out["figures"], bool):
         raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
     sep = a["separation"]
-    cont = None
-    if "surrogate" in d or "continuation" in d:    # tuning.continuation: replaces search.smooth_sig
-        from tuning.continuation import make_continuation
-        if "smooth_sig" in (d.get("search") or {}):
-            raise ValueError("search.smooth_sig and [surrogate] both set the search's surrogate: "
-                             "give smooth_sig in [surrogate] only")
-        cont = make_continuation(d.get("surrogate"), d.get("continuation"), cfg)
+    # the search's surrogate: [surrogate] / [continuation] (ftibvs_jax.continuation), else DEFAULT_SURROGATE
+    sur = d.get("surrogate", None if "continuation" in d else DEFAULT_SURROGATE)
+    cont = make_continuation(sur, d.get("continuation"), cfg)
     prob = FalsifyProblem(
         name=str(d.get("name", meta.get("name", "falsify"))), description=str(d.get("description", "")),
-        base=base, cfg=cfg.replace(record_every=0, checkpoint=False, smooth_sig=0.0, progress=False,
-                                   control_period=periods[0]),
+        base=base, cfg=cfg.exact_law().replace(record_every=0, checkpoint=False, progress=False,
+                                               control_period=periods[0]),
         meta=meta, layout=make_layout(base, d.get("bounds")), periods=periods,
         seed=_number("seed", d.get("seed", 0), 0, integer=True), starts=starts,
         steps=_number("search.steps", s["steps"], 0, integer=True),
         lr=_number("search.lr", s["lr"], 0.0, strict_lo=True),
-        smooth_sig=_number("search.smooth_sig", s["smooth_sig"], 0.0),
         grad_mode=s["grad_mode"], objective=s["objective"], temperature=_number("search.temperature", s["temperature"], 0.0, strict_lo=True),
         backtrack=_number("search.backtrack", s["backtrack"], 0, integer=True), restart=s["restart"],
         clearance=_number("assumptions.clearance", a["clearance"]),
@@ -240,6 +235,5 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "
                          f"forward and a backward pass), got {prob.ratio}")
-    from .space import feasibility
     feasibility(prob)
     return prob

@@ -1,11 +1,11 @@
-"""Static simulation configuration (hashable; Python scalars only, no jnp), and the typed
-scalar checks (``real``, ``integer``, ``boolean``) shared by every file loader."""
+"""Static simulation configuration (hashable; Python scalars only, no jnp); its fields are
+checked by the one validator module, ``ftibvs_jax.checks``."""
 from __future__ import annotations
 
 import dataclasses
 import math
 
-import numpy as np
+from .checks import boolean, integer, is_bool as _is_bool, real, short as _short
 
 SELECTIONS = ("window", "strict")
 LINE0 = ("line", "segment")
@@ -18,65 +18,13 @@ DT_MIN = 1e-6
 MAX_STEPS = 2**31 - 1
 
 
-def _short(v, n: int = 60) -> str:
-    r = repr(v)
-    return r if len(r) <= n else r[: n - 3] + "..."
-
-
-def _is_bool(v) -> bool:
-    return isinstance(v, (bool, np.bool_))
-
-
-def real(name: str, v, lo=None, hi=None, lo_open=False, unit: str = "") -> float:
-    """``v`` as a finite float, or a ValueError naming ``name`` and the allowed range.
-
-    Booleans and strings are refused (TOML ``true`` or ``"1.5"`` is not a number);
-    ints and NumPy scalars are accepted and returned as float.
-    """
-    u = f" ({unit})" if unit else ""
-    x = math.nan
-    if not _is_bool(v) and not isinstance(v, (str, bytes)) and getattr(v, "ndim", 0) == 0:
-        try:
-            x = float(v)
-        except (TypeError, ValueError, OverflowError):
-            pass
-    if lo is not None and hi is not None:
-        rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
-    elif lo is not None:
-        rng = f"{'>' if lo_open else '>='} {lo:g}"
-    else:
-        rng = "" if hi is None else f"<= {hi:g}"
-    if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) or (
-            hi is not None and x > hi):
-        raise ValueError(f"{name} must be a finite number {rng}{u}, got {_short(v)}".replace("  ", " "))
-    return x
-
-
-def integer(name: str, v, lo=None, hi=None, what: str = "") -> int:
-    """``v`` as an int (bool, float and str refused), or a ValueError naming ``name``."""
-    w = f" ({what})" if what else ""
-    ok = (not _is_bool(v) and hasattr(v, "__index__") and getattr(v, "ndim", 0) == 0)
-    x = v.__index__() if ok else None
-    if not ok or (lo is not None and x < lo) or (hi is not None and x > hi):
-        rng = (f" >= {lo}" if lo is not None else "") + (f" and <= {hi}" if hi is not None else "")
-        raise ValueError(f"{name} must be an integer{rng}{w}, got {_short(v)}")
-    return x
-
-
-def boolean(name: str, v) -> bool:
-    """``v`` as a bool: only true/false (a TOML string "false" or the number 1 is refused)."""
-    if not _is_bool(v):
-        raise ValueError(f"{name} must be true or false (a boolean, not a string or number), got {_short(v)}")
-    return bool(v)
-
-
 def _set(obj, name, value):
     object.__setattr__(obj, name, value)
 
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Everything that changes the compiled program (DESIGN 3).
+    """Everything that changes the compiled program (design §3).
 
     Every field is type-checked (a boolean is ``True``/``False``, a number is an int or
     float, never a bool or a string) and range-checked eagerly; a bad value is a
@@ -86,22 +34,22 @@ class SimConfig:
       duration: simulated time T (s), > 0 and a whole number K of control periods (a
         duration such as 10.003 s at T_c = 0.01 s is refused, naming the nearest valid
         ones, instead of being rounded); the rollout has ``n_control`` = K control
-        instants t_k = k * T_c, k = 0..K-1, and ends in the state at t = T (DESIGN 5).
+        instants t_k = k * T_c, k = 0..K-1, and ends in the state at t = T (design §5).
       dt: RK4 step of both unicycles (s), >= DT_MIN = 1e-6.
       control_period: T_c (s), a whole multiple of dt, in CONTROL_PERIOD_RANGE
         [1e-4, 1] s (1 Hz to 10 kHz). With ``continuous`` it must equal dt.
       selection: obstacle selection rule, "window" (default) or "strict" (0 < lambda < 1).
       line0: "line" (the paper's infinite Line 0) or "segment" (distances to the
-        leader-follower segment; DESIGN 6).
+        leader-follower segment; design §7).
       dtype: "float64" (reproduction) or "float32" (speed).
       record_every: keep a record every this many control instants (1 <= . <= K), or 0
         for a metrics-only rollout.
       checkpoint: rematerialise each record block in the backward pass
         (memory ~ T / record_every + record_every instead of ~ T).
       smooth_sig: eps of the optional smoothing of sig(x)^a (finite, >= 0; 0 = exact
-        law, DESIGN 7).
+        law, design §8).
       select_tau: tau (m) of the surrogate's soft obstacle selection (finite, >= 0;
-        0 = the paper's hard argmin; > 0 needs selection = "window"; DESIGN 8).
+        0 = the paper's hard argmin; > 0 needs selection = "window"; design §8).
         ``smooth_sig > 0`` or ``select_tau > 0`` is the differentiable surrogate
         (``is_surrogate``); ``exact_law()`` is the same config with both 0.
       noise: apply the scenario's sensor-noise standard deviations (needs a key).
@@ -111,10 +59,10 @@ class SimConfig:
       continuous: integrate the paper's continuous-time closed loop instead of sampling
         it: the controller and its ODEs (17), (37), (38) are evaluated at every RK4
         stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
-        step dt (DESIGN 5). Needs control_period = dt (events, metrics and the record
+        step dt (design §5). Needs control_period = dt (events, metrics and the record
         then run at every RK4 step), delay = 0 and noise = false.
       training: the unfrozen training rollout of gradient tuning and falsification
-        (docs/design.md, "Training mode"): an event is recorded (status, event_time) but
+        (design §8): an event is recorded (status, event_time) but
         the scenario keeps integrating; the law is made total (the barrier transform (32)
         continued linearly just inside its domain, the depth clamped in front of the
         camera, the obstacle distances of the T_j terms floored) and the smooth penalties

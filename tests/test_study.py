@@ -12,6 +12,7 @@ import pytest
 
 import ftibvs_jax as fj
 from ftibvs_jax import metrics, study
+from ftibvs_jax.assumption1 import REASONS, assumption1, leader_path
 from ftibvs_jax.cli import main as ftibvs_main
 
 
@@ -111,16 +112,16 @@ def test_cost_ratio_floor_and_keys():
 
 # ---------------------------------------------------------------- Assumption 1
 def test_assumption1_reason_codes():
-    _, px, py, _ = study.leader_path(np.zeros((3, 3)), np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1)), 10.0)
+    _, px, py, _ = leader_path(np.zeros((3, 3)), np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1)), 10.0)
     assert px[0, -1] == pytest.approx(10.0) and np.all(py == 0)             # straight along x
     C = np.array([[[5.0, 3.0], [5.0, -3.0]],       # clear of the path, 6 m apart
                   [[5.0, 1.0], [5.0, -3.0]],       # the first is 0.5 m from the leader's disc
                   [[5.0, 3.0], [7.0, 3.0]]])       # clear, edges 1.4 m apart (> 2 r_f = 0.4 m)
     R = np.full((3, 2), 0.3)
     r = np.full(3, 0.2)
-    why = study.assumption1(C, R, px, py, r, r, clearance=0.6)
-    assert why.tolist() == ["", study.ASSUMPTION1_REASONS[0], ""]
-    why = study.assumption1(C, R, px, py, r, r, clearance=0.6, separation=1.5)
+    why = assumption1(C, R, px, py, r, r, clearance=0.6)
+    assert why.tolist() == ["", REASONS[0], ""]
+    why = assumption1(C, R, px, py, r, r, clearance=0.6, separation=1.5)
     assert why.tolist() == ["", "assumption1_leader_clearance", "assumption1_obstacle_separation"]
 
 
@@ -198,3 +199,24 @@ def test_rollout_progress_reports_the_end_and_changes_nothing(capsys):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)
     fj.simulate_batch(fj.stack([sc, sc]), cfg.replace(progress=True, record_every=0))
     assert "[ftibvs] 500/500 instants (100.0%)" in capsys.readouterr().err
+
+
+def test_rollout_takes_its_progress_reporter_from_the_caller(capsys):
+    """The model prints nothing itself: ``rollout(progress=factory)`` calls the factory once
+    with (K, T_c) when traced and its reporter with the instants done; SimConfig.progress
+    alone does nothing at this floor (the public API turns it into the toolbox's line)."""
+    import jax
+
+    import ftibvs_jax as fj
+    sc, cfg, _ = fj.load("case1")
+    cfg = cfg.replace(duration=0.5, record_every=0, progress=True)
+    seen = []
+
+    def factory(K, control_period):
+        seen.append((K, control_period))
+        return lambda k: seen.append(int(k))
+    jax.block_until_ready(fj.rollout(sc, cfg, progress=factory))
+    jax.block_until_ready(fj.rollout(sc, cfg))
+    jax.effects_barrier()
+    assert seen[0] == (cfg.n_control, cfg.control_period) and seen[-1] == cfg.n_control
+    assert capsys.readouterr().err == ""

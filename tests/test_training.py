@@ -47,7 +47,7 @@ def test_total_error_transform_matches_numpy_and_its_partials(e):
 
 def _case2(**kw):
     sc, cfg, _ = fj.load("case2")
-    return sc, cfg.replace(duration=6.0, dt=0.01, control_period=0.01, record_every=0, **kw)
+    return sc, cfg.replace(**{"duration": 3.5, "dt": 0.01, "control_period": 0.01, "record_every": 0, **kw})
 
 
 def test_training_rollout_without_events_is_the_exact_law():
@@ -61,8 +61,9 @@ def test_training_rollout_without_events_is_the_exact_law():
 
 @pytest.fixture(scope="module")
 def failing():
-    """Case II with a leader 3x faster: the exact law ends 'boundary' at 3.33 s."""
-    sc, cfg = _case2()
+    """Case II with a leader 3x faster: the exact law ends 'boundary' at 3.33 s, the training
+    mode's first event is 'occlusion' at 3.99 s (of 4.5)."""
+    sc, cfg = _case2(duration=4.5)
     return sc.replace(leader=sc.leader.replace(v=sc.leader.v * 3)), cfg
 
 
@@ -88,10 +89,9 @@ def test_training_gradient_is_finite_after_an_event_and_exact_before(failing):
         st, run, _ = fj.rollout(s.replace(gains=s.gains.replace(K1=s.gains.K1 * k1)), c)
         return jnp.sum(run.ints[:4]) + jnp.sum(run.ints[8:])
 
-    g = jax.jit(jax.grad(cost), static_argnums=2)
+    g = jax.jit(jax.jacfwd(cost), static_argnums=2)      # (forward mode: one parameter, cheaper to compile)
     assert np.isfinite(float(g(1.0, sc, tcfg)))
-    ok, ocfg = _case2()
-    ocfg = ocfg.replace(duration=3.0, training=True)
+    ok, ocfg = _case2(training=True)
     ad = float(g(1.0, ok, ocfg))
     f = jax.jit(cost, static_argnums=2)
     h = 1e-5
@@ -185,6 +185,12 @@ def test_zeroth_order_recovers_a_quadratic_gradient_and_alpha_mixes():
     assert float(alpha) == pytest.approx(float(v_zo / (v_fo + v_zo)), rel=1e-12)
     _, alpha_b = E.mix(G.mean(0) + 100.0, G, m, g, Z, m, est)
     assert float(alpha_b) == 0.0
+    # fixed: alpha g_FO (scaled to |g_ZO|) + (1 - alpha) g_ZO
+    fixed = dataclasses.replace(est, mix="fixed", alpha=0.25)
+    g_fix, a = E.mix(10.0 * G.mean(0), G, m, g, Z, m, fixed)
+    gf = np.asarray(G.mean(0))
+    want = 0.25 * gf / np.linalg.norm(gf) * np.linalg.norm(np.asarray(g)) + 0.75 * np.asarray(g)
+    np.testing.assert_allclose(np.asarray(g_fix), want, rtol=1e-12)
 
 
 def test_fd_agreement_is_zero_for_a_consistent_gradient_and_large_for_a_wrong_one():
@@ -244,10 +250,10 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
         s = sc.replace(leader=sc.leader.replace(v=sc.leader.v * v))
         st, run = fj.rollout(s, cfg.replace(event_time=True))[:2]
         return (run.n_ok - 1 + run.event_frac) * cfg.control_period
-    ad = float(jax.jit(jax.grad(t_event))(1.0))
+    ad = float(jax.jit(jax.jacfwd(t_event))(1.0))
     f = jax.jit(t_event)
     fd = lambda h: (float(f(1.0 + h)) - float(f(1.0 - h))) / (2 * h)
     assert ad != 0.0 and ad == pytest.approx(fd(1e-8), rel=1e-4)
     # ... and only locally: at h = 1e-3 the event time moves 60x less than the derivative
-    # says (the rough landscape of docs/tuning.md; measured: AD 2112 s, FD(1e-3) 31.5 s)
+    # says (the rough landscape of design §8; measured: AD 2112 s, FD(1e-3) 31.5 s)
     assert abs(fd(1e-3)) < 0.1 * abs(ad)

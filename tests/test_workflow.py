@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -336,9 +337,22 @@ def test_ctrl_c_mid_run_exits_130_not_a_crash(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "ftibvs_jax.cli", "simulate", "case2", "--duration", "600",
                           "--out", str(tmp_path / "s")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)                           # compiled and running (600 s simulated: ~5 s more)
+    # wait for the event, not for a time: the first progress line says it is compiled and
+    # running (a fixed 4 s sleep sent the signal during the import on a loaded machine)
+    chunks, seen = [], threading.Event()
+
+    def read():
+        for ch in iter(lambda: p.stderr.read(1), ""):
+            chunks.append(ch)
+            if not seen.is_set() and "s simulated" in "".join(chunks[-64:]):
+                seen.set()
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    assert seen.wait(timeout=300), "".join(chunks)[-2000:]
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    p.wait(timeout=120)
+    t.join(timeout=30)
+    err = "".join(chunks)
     assert p.returncode == 130, (p.returncode, err[-2000:])
     assert err.count("ftibvs: interrupted (this command does not resume)") == 1 and "Fatal" not in err
 
@@ -401,7 +415,8 @@ def test_tune_run_labels_initial_writes_tuned_scenario_and_notes_resume(tmp_path
     best = np.log([6.0])
     fake = {"best_theta": best, "best_gains": {"K1[0]": 6.0}, "initial_gains": {"K1[0]": 3.0}, "best_loss": 0.5,
             "history": {"loss": np.asarray([1.0, 0.5]), "rollouts": np.asarray([2.0, 4.0])}, "rollouts": 4.0,
-            "cost": {"ratio": 2.0, "grad_s": 0.1, "forward_s": 0.05}}
+            "cost": {"ratio": 2.0, "grad_s": 0.1, "forward_s": 0.05, "measured_ratio": 2.0},
+            "estimator": "mean", "surrogate": "exact law"}
     row = {c: 1.0 for c in emod.COLUMNS} | {"n": 1, "failures": {}}
     monkeypatch.setattr(pmod, "build_problem", lambda c: Prob())
     monkeypatch.setattr(tmod, "train", lambda *a, **k: fake)
@@ -414,6 +429,7 @@ def test_tune_run_labels_initial_writes_tuned_scenario_and_notes_resume(tmp_path
     assert notes == [f"ftibvs-tune: resuming {out} at iteration 2 of 4 (checkpoint.npz)"]
     md = (out / "results.md").read_text()
     assert "| parameter | initial | gradient |" in md and "| initial |" in md and "| paper" not in md
+    assert "Estimator: mean. Law of the gradient's rollouts: exact law." in md
     assert res["initial_gains"] == {"K1[0]": 3.0} and res["tuned_scenarios"] == ["tuned_scenario.toml"]
     assert res["provenance"]["config"]["name"] == "stub" and res["provenance"]["seeds"]["cmaes"] == 0
     tuned, _, _ = fj.load(out / "tuned_scenario.toml")

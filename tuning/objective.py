@@ -28,6 +28,7 @@ import numpy as np
 
 import ftibvs_jax as fj
 from ftibvs_jax.metrics import INT_KEYS, PENALTY_NAMES
+from ftibvs_jax.sim import DEFAULT_CONTROLLER
 
 from .params import ParamSpec
 
@@ -66,9 +67,7 @@ def make_weights(d: dict | None, normalise: bool = True) -> Weights:
     return Weights(vals, float(d.get("fail", 10.0)), bool(normalise))
 
 
-DEFAULT_CONTROLLER = fj.FTIBVSC()
-
-# Training mode's failure term (docs/tuning.md "Training mode"): a softplus hinge of the soft
+# Training mode's failure term (design §8): a softplus hinge of the soft
 # margin m (normalised units) below HINGE_M0, with width HINGE_T: ~0 for a safe run (m ~ 1),
 # ~ -m for a failed one, so w_fail pays in proportion to how far the run went past its limits.
 HINGE_M0, HINGE_T = 0.5, 0.25
@@ -87,7 +86,6 @@ def soft_margin(run, control_period):
 def fail_hinge(m):
     """HINGE_T softplus((HINGE_M0 - m) / HINGE_T): the training mode's smooth failure term."""
     return HINGE_T * jax.nn.softplus((HINGE_M0 - m) / HINGE_T)
-
 
 @dataclasses.dataclass(frozen=True)
 class Objective:

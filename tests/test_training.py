@@ -257,3 +257,15 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     # ... and only locally: at h = 1e-3 the event time moves 60x less than the derivative
     # says (the rough landscape of design §8; measured: AD 2112 s, FD(1e-3) 31.5 s)
     assert abs(fd(1e-3)) < 0.1 * abs(ad)
+
+
+def test_gradient_warning_says_what_is_wrong_and_what_to_try():
+    from tuning.train import gradient_warning
+    ok = {"g_med": 1.0, "g_max": 5.0, "fd_rel": 0.01, "n_masked": 0}
+    assert gradient_warning(ok, 1.0) is None
+    w = gradient_warning(dict(ok, g_max=5e4), 3.0)
+    assert "exploding" in w and 'estimator = "clip"' in w
+    assert gradient_warning(dict(ok, g_max=5e4), 3.0, robust=True) is None    # clip bounds each share
+    assert "finite difference" in gradient_warning(dict(ok, fd_rel=0.9), 1.0)
+    assert "masked" in gradient_warning(dict(ok, n_masked=2), 1.0)
+    assert "exploding" in gradient_warning(ok, float("inf"), robust=True)

@@ -86,15 +86,16 @@ def _step_fn(obj: Objective, okey: tuple, est: Estimator = Estimator(), obj_exac
     return jax.jit(step), tx
 
 
-def gradient_warning(health: dict, gnorm: float) -> str | None:
+def gradient_warning(health: dict, gnorm: float, robust: bool = False) -> str | None:
     """One line saying what is wrong with a step's gradient and what to try, or None.
 
-    Exploding: the largest per-scenario norm is > 1e3 x the median, or the estimate is
-    > 1e6; inconsistent: the directional finite difference disagrees (fd_rel > 0.5); masked:
-    some scenarios' gradients were not finite."""
+    Exploding: the largest per-scenario norm is > 1e3 x the median (not flagged when the
+    estimator is ``robust``, clip or normalise, which bounds each scenario's share), or the
+    estimate is > 1e6; inconsistent: the directional finite difference disagrees (fd_rel >
+    0.5); masked: some scenarios' gradients were not finite."""
     msgs = []
     g_med, g_max, fd = health["g_med"], health["g_max"], health["fd_rel"]
-    if (g_med > 0 and g_max > 1e3 * g_med) or gnorm > 1e6 or not math.isfinite(gnorm):
+    if (not robust and g_med > 0 and g_max > 1e3 * g_med) or gnorm > 1e6 or not math.isfinite(gnorm):
         msgs.append(f"exploding gradient (|g_i| max {g_max:.3g} vs median {g_med:.3g}, |g| {gnorm:.3g})")
     if math.isfinite(fd) and fd > 0.5:
         msgs.append(f"gradient disagrees with a finite difference (rel. {fd:.2f})")
@@ -267,7 +268,7 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
             nfail, n_nonfinite = int(nfail[0]), int(nfail[1])
             loss, gnorm = float(loss), float(gnorm)
             health = {k: float(v) for k, v in health.items()}
-            warn = gradient_warning(health, gnorm)
+            warn = gradient_warning(health, gnorm, robust=est.name in ("clip", "normalise"))
             extra = []
             if cont.enabled:                                    # the exact law decides what counts
                 le, info_e = exact_f(theta, *args)

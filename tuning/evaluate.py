@@ -218,7 +218,7 @@ def plot_loss(grad_hist: dict | None, cma_hist: dict | None, path, rtol: float =
     ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 1.5, 2.0, 3.0, 5.0, 7.0)))
     ax.yaxis.set_major_formatter(ScalarFormatter())
     ax.yaxis.set_minor_formatter(NullFormatter())
-    ax.set_xlabel("counted rollouts (gradient step = fwd+bwd wall-time ratio x B)")
+    ax.set_xlabel("counted rollouts (a gradient step = its counted ratio x B)")
     ax.set_ylabel("training loss")
     ax.set_title("training loss", fontsize=10)
     below = dict(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=7)

@@ -16,6 +16,13 @@ summary.json also holds the full config (after the command-line overrides), the 
 the provenance record (package, jax/jaxlib versions, backend, git commit).
 ``--n`` is ``--starts`` (the number of search starts), for the same flag as the other
 commands. A falsification does not resume: Ctrl-C prints the command that reruns it.
+
+`ftibvs-falsify CONFIG --estimate --out DIR` instead estimates the failure probability of
+the base scenario's gains (``--gain NAME=VALUE`` overrides one) over the valid box by
+cross-entropy importance sampling (``falsify.estimate``; ``--n-final``, ``--n-level``,
+``--levels``, ``--rho``), with ``--mc N`` plain Monte-Carlo samples beside it, and writes
+DIR/estimate.json (and run.json, kind "falsify-estimate"); it prints one line: the
+estimate, its 95 % interval and the rollouts spent.
 """
 from __future__ import annotations
 
@@ -231,6 +238,52 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
     return summ
 
 
+def run_estimate(prob, out_dir, n_final=2048, n_level=1024, levels=6, rho=0.1, mc=0, gains=None,
+                 defensive=0.1, log=print, config=None) -> dict:
+    """CE-IS estimate (``falsify.estimate.estimate``) and, with ``mc`` > 0, plain MC
+    (``mc_estimate``) of the failure probability; writes DIR/estimate.json atomically into
+    its own claimed folder (kind "falsify-estimate"); returns the record."""
+    from ftibvs_jax.study import atomic_json, claim_folder, provenance
+
+    from .estimate import estimate, mc_estimate
+    out = Path(out_dir)
+    claim_folder(out, "falsify-estimate", None, {"name": prob.name, "config": config, "seed": prob.seed})
+    t0 = time.perf_counter()
+    r = estimate(prob, gains, n_final=n_final, levels=levels, rho=rho, n_level=n_level, defensive=defensive,
+                 log=log)
+    r["wall_s"] = round(time.perf_counter() - t0, 2)
+    rec = {"name": prob.name, "parameters": list(prob.layout.names), "low": list(prob.layout.low),
+           "high": list(prob.layout.high), "period": prob.periods[0], "duration": prob.cfg.duration,
+           "gains": gains or {}, "ce_is": r, "mc": None}
+    line = (f"{prob.name}: CE-IS p = {r['p']:.4g} (95% CI {r['ci'][0]:.4g} to {r['ci'][1]:.4g}), "
+            f"{r['rollouts']} rollouts")
+    if mc:
+        t1 = time.perf_counter()
+        m = mc_estimate(prob, mc, gains)
+        m["wall_s"] = round(time.perf_counter() - t1, 2)
+        rec["mc"] = m
+        line += f"; MC p = {m['p']:.4g} (95% CI {m['ci'][0]:.4g} to {m['ci'][1]:.4g}), {m['rollouts']} rollouts"
+    rec.update(seed=prob.seed, config=config, provenance=provenance(config=config, seeds={"seed": prob.seed}))
+    atomic_json(out / "estimate.json", rec)
+    log(line)
+    return rec
+
+
+def _gains(items) -> dict:
+    """{name: float or [floats]} of --gain NAME=VALUE (VALUE: a number or comma-separated numbers)."""
+    out = {}
+    for it in items or []:
+        name, eq, val = it.partition("=")
+        try:
+            if not eq:
+                raise ValueError
+            v = [float(x) for x in val.split(",")]
+        except ValueError:
+            raise ValueError(f"--gain wants NAME=VALUE (VALUE a number or numbers, comma-separated), got {it!r}") from None
+        out[name.strip()] = v[0] if len(v) == 1 else v
+    return out
+
+
 def config_dict(source, overrides: dict) -> dict:
     """The parsed config (a dict; shipped name, path or dict) with ``overrides``
     {section.key: value} applied, as ``load_config`` reads it (for the records)."""
@@ -260,6 +313,14 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, help="override sim.duration (s)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the random-sampling baseline")
     ap.add_argument("--no-figures", action="store_true", help="save failures without figures")
+    ap.add_argument("--estimate", action="store_true",
+                    help="estimate the failure probability over the box (CE importance sampling) instead")
+    ap.add_argument("--n-final", type=int, default=2048, help="--estimate: samples of the final IS stage")
+    ap.add_argument("--n-level", type=int, default=1024, help="--estimate: samples per CE level")
+    ap.add_argument("--levels", type=int, default=6, help="--estimate: at most this many CE levels")
+    ap.add_argument("--rho", type=float, default=0.1, help="--estimate: CE elite fraction")
+    ap.add_argument("--mc", type=int, default=0, help="--estimate: also N plain Monte-Carlo samples")
+    ap.add_argument("--gain", action="append", metavar="NAME=VALUE", help="--estimate: set a gain (repeatable)")
     add_figure_args(ap)
     args = ap.parse_args(argv)
     use_figure_args(args)
@@ -272,11 +333,25 @@ def main(argv=None) -> int:
             over[k] = v
     try:
         prob = load_config(args.config, over)
+        gains = _gains(args.gain)
+        if args.estimate:
+            from .estimate import with_gains
+            with_gains(prob, gains)          # an unknown gain is a usage error
+            for flag, v, lo in (("--n-final", args.n_final, 2), ("--n-level", args.n_level, 2),
+                                ("--levels", args.levels, 0), ("--mc", args.mc, 0)):
+                if v < lo:
+                    raise ValueError(f"{flag} must be >= {lo}, got {v}")
+            if not 0 < args.rho < 1:
+                raise ValueError(f"--rho must be in (0, 1), got {args.rho}")
     except ValueError as exc:
         print(f"ftibvs-falsify: error: {exc}", file=sys.stderr)   # as run_main and the other commands
         return 2
 
     def body():
+        if args.estimate:
+            run_estimate(prob, args.out, n_final=args.n_final, n_level=args.n_level, levels=args.levels, rho=args.rho,
+                         mc=args.mc, gains=gains, config=config_dict(args.config, over))
+            return 0
         run(prob, args.out, figures=False if args.no_figures else None, baseline=False if args.no_baseline else None,
             config=config_dict(args.config, over))
         return 0

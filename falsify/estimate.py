@@ -247,7 +247,8 @@ def with_gains(prob, gains: dict | None):
     bad = set(gains) - set(g.__dataclass_fields__)
     if bad:
         raise ValueError(f"unknown gain(s) {sorted(bad)}; gains are {sorted(g.__dataclass_fields__)}")
-    new = g.replace(**{k: np.asarray(v, np.float64).reshape(np.shape(getattr(g, k))) for k, v in gains.items()})
+    new = g.replace(**{k: np.broadcast_to(np.asarray(v, np.float64), np.shape(getattr(g, k))).copy()
+                       for k, v in gains.items()})
     return dataclasses.replace(prob, base=prob.base.replace(gains=new))
 
 

@@ -95,11 +95,11 @@ def beta_density(U: np.ndarray, a, b) -> np.ndarray:
 
 
 def digamma(x):
-    """psi(x) for x > 0 (NumPy; recurrence to x >= 6, then the asymptotic series)."""
+    """psi(x) for x > 0 (NumPy; recurrence to x >= 10, then the asymptotic series)."""
     x = np.asarray(x, np.float64).copy()
     acc = np.zeros_like(x)
-    while np.any(x < 6):
-        lo = x < 6
+    while np.any(x < 10):
+        lo = x < 10
         acc[lo] -= 1.0 / x[lo]
         x[lo] += 1.0
     r = 1.0 / (x * x)
@@ -110,8 +110,8 @@ def trigamma(x):
     """psi'(x) for x > 0 (NumPy)."""
     x = np.asarray(x, np.float64).copy()
     acc = np.zeros_like(x)
-    while np.any(x < 6):
-        lo = x < 6
+    while np.any(x < 10):
+        lo = x < 10
         acc[lo] += 1.0 / x[lo] ** 2
         x[lo] += 1.0
     r = 1.0 / (x * x)
@@ -158,7 +158,7 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     den = 1 + z * z / n
     c = (p + z * z / (2 * n)) / den
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, c - h), min(1.0, c + h)
+    return (0.0 if k == 0 else max(0.0, c - h)), (1.0 if k == n else min(1.0, c + h))
 
 
 def _cost(scores) -> int:
@@ -174,6 +174,21 @@ def monte_carlo(score_fn, n: int, dim: int, seed: int = 0) -> dict:
     p = k / n
     return {"method": "mc", "p": p, "se": math.sqrt(p * (1 - p) / n), "ci": list(wilson(k, n)),
             "failures": k, "n": n, "rollouts": _cost(s)}
+
+
+def is_stage(scores, w) -> dict:
+    """The importance-sampling estimate of P_p0(score >= 0) from n samples of q with
+    scores [n] and weights w = p0 / q [n]: p, se, ci (95 %, normal, clipped at 0) and ess
+    (Kish effective sample size of the failures' weights)."""
+    s, w = np.asarray(scores, np.float64), np.asarray(w, np.float64)
+    n = len(s)
+    f = s >= 0
+    y = np.where(f, w, 0.0)
+    p = float(np.mean(y))
+    se = float(np.std(y, ddof=1) / math.sqrt(n)) if n > 1 else float("inf")
+    wf = w[f]
+    ess = float(wf.sum() ** 2 / np.sum(wf ** 2)) if wf.size else 0.0
+    return {"p": p, "se": se, "ci": [max(0.0, p - Z95 * se), p + Z95 * se], "ess": ess}
 
 
 def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: int = 6, rho: float = 0.1,
@@ -222,18 +237,12 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
             break
     U = q.sample(n_final, dim, rng)
     s = np.asarray(score_fn(U), np.float64)
+    st = is_stage(s, q.weights(U))
     f = s >= 0
-    w = q.weights(U)
-    y = np.where(f, w, 0.0)
-    p = float(np.mean(y))
-    se = float(np.std(y, ddof=1) / math.sqrt(n_final)) if n_final > 1 else float("inf")
-    wf = w[f]
-    ess = float(wf.sum() ** 2 / np.sum(wf ** 2)) if wf.size else 0.0
     cost_final = _cost(s)
-    return {"method": "ce-is", "p": p, "se": se, "ci": [max(0.0, p - Z95 * se), p + Z95 * se],
-            "failures": int(f.sum()), "n_final": n_final, "rollouts": cost_adapt + cost_final,
+    return {"method": "ce-is", **st, "failures": int(f.sum()), "n_final": n_final, "rollouts": cost_adapt + cost_final,
             "rollouts_adapt": cost_adapt, "rollouts_final": cost_final, "levels": hist,
-            "proposal": q.to_dict(), "ess": ess, "rho": rho, "n_level": n_level, "defensive": defensive}
+            "proposal": q.to_dict(), "rho": rho, "n_level": n_level, "defensive": defensive}
 
 
 # --------------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 
 Modules: ``config`` (``load_config`` -> ``FalsifyProblem``), ``space`` (the box, points ->
 scenarios, the assumptions), ``search`` (gradient search and random baseline),
-``failures`` (saved, replayable failures), ``cli`` (``ftibvs-falsify``)."""
+``failures`` (saved, replayable failures), ``estimate`` (the failure probability over a box:
+cross-entropy importance sampling and plain Monte Carlo), ``cli`` (``ftibvs-falsify``)."""
 from .config import SEARCH_LEAVES, FalsifyProblem, Layout, load_config, make_layout
 from .space import check, feasibility, from_box, sample_valid, to_box
 from .search import Found, Trace, gradient_search, random_search, smooth_margin

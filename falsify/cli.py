@@ -256,7 +256,7 @@ def run_estimate(prob, out_dir, n_final=2048, n_level=1024, levels=6, rho=0.1, m
            "high": list(prob.layout.high), "period": prob.periods[0], "duration": prob.cfg.duration,
            "gains": gains or {}, "ce_is": r, "mc": None}
     line = (f"{prob.name}: CE-IS p = {r['p']:.4g} (95% CI {r['ci'][0]:.4g} to {r['ci'][1]:.4g}), "
-            f"{r['rollouts']} rollouts")
+            f"{r['rollouts']} rollouts" + (f" [CE-IS warning: {r['warning']}]" if r["warning"] else ""))
     if mc:
         t1 = time.perf_counter()
         m = mc_estimate(prob, mc, gains)

@@ -46,6 +46,7 @@ import math
 import numpy as np
 
 Z95 = 1.959963984540054
+MIN_FAILURES = 10      # fewer failures (or effective ones) in the final stage: the CI is flagged
 U_EPS = 1e-12          # samples are kept in [U_EPS, 1 - U_EPS] (finite logits)
 AB_MIN, AB_MAX = 0.1, 1e4   # the range of a fitted Beta parameter (a degenerate elite set)
 
@@ -206,7 +207,8 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
     Returns a dict: p, se, ci (95 %, normal, clipped at 0), failures (in the final stage),
       n_final, rollouts (adaptation + final), rollouts_adapt, levels (gamma, elites, the
       proposal per level), proposal (the final one), ess (Kish effective sample size of
-      the final weights on the failures).
+      the final weights on the failures), warning (None, or why the normal interval is
+      not to be trusted: fewer than ``MIN_FAILURES`` failures or effective failures).
     """
     if not 0 < rho < 1:
         raise ValueError(f"rho must be in (0, 1), got {rho}")
@@ -240,7 +242,12 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
     st = is_stage(s, q.weights(U))
     f = s >= 0
     cost_final = _cost(s)
-    return {"method": "ce-is", **st, "failures": int(f.sum()), "n_final": n_final, "rollouts": cost_adapt + cost_final,
+    warn = None
+    if f.sum() < MIN_FAILURES or st["ess"] < MIN_FAILURES:
+        warn = (f"{int(f.sum())} failures (effective {st['ess']:.1f}) in the final stage: the normal interval is "
+                f"unreliable; raise n_final / n_level or levels")
+    return {"method": "ce-is", **st, "failures": int(f.sum()), "warning": warn, "n_final": n_final,
+            "rollouts": cost_adapt + cost_final,
             "rollouts_adapt": cost_adapt, "rollouts_final": cost_final, "levels": hist,
             "proposal": q.to_dict(), "rho": rho, "n_level": n_level, "defensive": defensive}
 

@@ -162,6 +162,11 @@ def test_end_to_end_ce_is_overlaps_mc(tmp_path):
     assert r["ci"][0] <= m["ci"][1] and m["ci"][0] <= r["ci"][1], (r["ci"], m["ci"])
     assert r["rollouts"] <= 512 * 4 + 1024 and r["failures"] > 0
     assert r["valid_fraction"] == pytest.approx(1.0, abs=0.02)
+    g = E.with_gains(prob, {"K1": 2.0, "gamma1": 0.5}).base.gains           # given gains, no rollout
+    np.testing.assert_array_equal(g.K1, np.full(np.shape(prob.base.gains.K1), 2.0))
+    assert float(g.gamma1) == 0.5 and np.array_equal(g.K2, prob.base.gains.K2)
+    with pytest.raises(ValueError, match="unknown gain"):
+        E.with_gains(prob, {"K9": 1.0})
     # the CLI on the same box (same compiled program): estimate.json and one line
     cfg = tmp_path / "rare_corner.toml"
     cfg.write_text(TOML)
@@ -172,3 +177,13 @@ def test_end_to_end_ce_is_overlaps_mc(tmp_path):
     assert rec["ce_is"]["rollouts"] <= 3 * 256 and rec["mc"]["rollouts"] == 256
     assert json.loads((out / "run.json").read_text())["kind"] == "falsify-estimate"
     assert fcli.main([str(cfg), "--estimate", "--out", str(tmp_path / "e2"), "--gain", "nope=1"]) == 2
+
+
+def test_few_failures_are_flagged():
+    """No failure set reached (levels = 0: the final stage is plain MC of a 1e-3 set with
+    200 samples): p = 0 and a warning, not a silent [0, 0] interval."""
+    r = E.ce_is(corner, 2, n_final=200, levels=0, seed=0)
+    assert r["failures"] < E.MIN_FAILURES and "unreliable" in r["warning"]
+    assert r["rollouts"] == 200 and r["levels"] == []
+    ok = E.ce_is(corner, 2, n_level=500, n_final=2000, seed=0)
+    assert ok["warning"] is None

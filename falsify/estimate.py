@@ -10,16 +10,20 @@ The core works in the unit cube u in (0, 1)^D (x = low + (high - low) u) on a ve
 point outside the nominal support (here: violating Assumptions 1-3), which is not simulated
 and costs no rollout. The nominal density p0 is uniform on the cube (p0 = 1).
 
-Proposal: a *defensive* mixture q(u) = alpha + (1 - alpha) prod_i LN(u_i; m_i, s_i), LN the
-logit-normal (logit u_i ~ N(m_i, s_i^2)), alpha = ``defensive`` (default 0.1). The
-logit-normal has a closed-form weighted MLE (the weighted mean and variance of logit u),
-reaches the cube's faces and corners, and the uniform component bounds every weight by
-p0 / q <= 1 / alpha (a pure logit-normal gives weights that grow without bound at the faces,
-an infinite-variance estimator when the failure set touches a face).
+Proposal: a *defensive* mixture q(u) = alpha + (1 - alpha) prod_i Beta(u_i; a_i, b_i),
+alpha = ``defensive`` (default 0.1): the uniform component bounds every weight by
+p0 / q <= 1 / alpha. The Beta family lives on the box itself and keeps a non-vanishing
+density at a face for b_i <= 1 (a_i <= 1), where rare failure sets of a box often lie; its
+CE update is the weighted Beta MLE (``ce_fit``: Newton on the digamma equations).
+Measured on a corner set of probability 1e-3 (tests/test_rare.py's toy), a logit-normal
+(Gaussian in logit coordinates, closed-form fit, same defensive mixture) was tried first:
+its density vanishes at the faces, so the far corner of the set carried rare large weights,
+and all five seeds' estimates came out low (0.80-0.92e-3, two of five 95 % intervals
+missing 1e-3); the Beta proposal covered 1e-3 in all five.
 
 Multilevel CE (Rubinstein & Kroese): level 0 samples p0; each level draws ``n_level`` points
 from the current q, takes gamma = min(0, the (1 - rho) quantile of the scores), and refits
-(m, s) to the elites (score >= gamma) weighted by p0 / q; it stops after the first level
+(a, b) to the elites (score >= gamma) weighted by p0 / q; it stops after the first level
 with gamma = 0 or after ``levels`` levels. The final stage draws ``n_final`` fresh points
 from the adapted q and returns
 
@@ -47,7 +51,7 @@ import numpy as np
 
 Z95 = 1.959963984540054
 MIN_FAILURES = 10      # fewer failures (or effective ones) in the final stage: the CI is flagged
-U_EPS = 1e-12          # samples are kept in [U_EPS, 1 - U_EPS] (finite logits)
+U_EPS = 1e-12          # samples are kept in [U_EPS, 1 - U_EPS] (finite log u, log(1 - u))
 AB_MIN, AB_MAX = 0.1, 1e4   # the range of a fitted Beta parameter (a degenerate elite set)
 
 
@@ -194,7 +198,7 @@ def is_stage(scores, w) -> dict:
 
 def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: int = 6, rho: float = 0.1,
           defensive: float = 0.1, smoothing: float = 1.0, seed: int = 0, log=None) -> dict:
-    """Multilevel cross-entropy adaptation of a defensive logit-normal proposal, then the
+    """Multilevel cross-entropy adaptation of a defensive Beta-mixture proposal, then the
     importance-sampling estimate of P_p0(score >= 0) (see the module docstring).
 
     Args:

@@ -91,7 +91,7 @@ def test_training_gradient_is_finite_after_an_event_and_exact_before(failing):
 
     g = jax.jit(jax.jacfwd(cost), static_argnums=2)      # (forward mode: one parameter, cheaper to compile)
     assert np.isfinite(float(g(1.0, sc, tcfg)))
-    ok, ocfg = _case2(training=True)
+    ok, ocfg = _case2()[0], tcfg                            # the event-free Case II, the same program
     ad = float(g(1.0, ok, ocfg))
     f = jax.jit(cost, static_argnums=2)
     h = 1e-5

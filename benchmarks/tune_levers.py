@@ -90,9 +90,9 @@ def lever_config(raw: dict, lever: str, iters: int) -> dict:
 
 
 def per_iter(raw: dict, B: int, ratio: float) -> float:
-    g = raw.get("gradient", {})
-    extra = 2 * g.get("zo_directions", 0) * B + 2 * min(g.get("fd_scenarios", 4), B)
-    return ratio * B + extra + (B if raw.get("surrogate") else 0)
+    """Counted rollouts of one step at a fixed ratio, as tuning.train counts them."""
+    cfg = load_config(raw)
+    return ratio * B + cfg.estimator().extra_rollouts(B) + (B if cfg.continuation().enabled else 0)
 
 
 def main(argv=None):

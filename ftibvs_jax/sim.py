@@ -326,7 +326,7 @@ def init_state(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=
 def init_running(dtype, event_time: bool = False) -> dict:
     """The scan's running-metric carry: separate [] / [2] arrays (a [B, 12] carry with a
     short minor axis costs far more per step on CPU); ``to_running`` stacks them.
-    ``event_time`` (SimConfig.event_time) adds the worst normalised margin of the last
+    ``event_time`` (SimConfig.event_time) adds the five normalised margins of the last
     instant and the event's fraction of its period."""
     z = jnp.zeros((), dtype)
     run = {f"min_{k}": jnp.asarray(jnp.inf, dtype) for k in MIN_KEYS}
@@ -346,8 +346,8 @@ def to_running(run: dict) -> Running:
                    final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"], event_frac=run.get("event_frac"))
 
 
-# the margin (MARGIN_NAMES index) whose crossing each event code is
-_EVENT_MARGIN = {FOV: 1, BOUNDARY: 0, COLLISION_LEADER: 2, COLLISION_OBSTACLE: 3, OCCLUSION: 4}
+# the event code of each margin's crossing, in MARGIN_NAMES order
+_MARGIN_EVENT = (BOUNDARY, FOV, COLLISION_LEADER, COLLISION_OBSTACLE, OCCLUSION)
 
 
 def _event_fraction(run, margins, ev, fail, k):
@@ -356,11 +356,10 @@ def _event_fraction(run, margins, ev, fail, k):
     0, by linear interpolation; 1 for any other event."""
     frac = jnp.ones((), margins[0].dtype)
     prev = {}
-    for j, (name, m_, s_) in enumerate(zip(MIN_KEYS, margins, MARGIN_SCALES)):
+    for name, m_, s_, code in zip(MIN_KEYS, margins, MARGIN_SCALES, _MARGIN_EVENT):
         x = jnp.where(jnp.isfinite(m_), m_, PENALTY_CAP * s_) / s_
         mp = run[f"prev_{name}"]
-        codes = [c for c, i in _EVENT_MARGIN.items() if i == j]
-        crossed = fail & (ev == codes[0]) & (x <= 0) & (mp > 0) & (k > 0)
+        crossed = fail & (ev == code) & (x <= 0) & (mp > 0) & (k > 0)
         f = mp / jnp.where(crossed, mp - x, 1.0)
         frac = jnp.where(crossed, jnp.clip(f, 1e-3, 1.0), frac)
         prev[f"prev_{name}"] = x
@@ -455,8 +454,7 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
         key=new_key)
     if cfg.training:
         # values go on after the first event, derivatives do not: the unfrozen law past an
-        # event is unstable (its gradient grows ~1e25 in 0.1 s, docs/design.md "Training
-        # mode"), so the state after the event and what is accumulated from it are constants
+        # event is unstable (its gradient grows ~1e25 in 0.1 s, design §8), so the state after the event and what is accumulated from it are constants
         new = _where(status == OK, new, jax.lax.stop_gradient(new))
 
     # Running metrics over ok instants (the record of an event instant is excluded).
@@ -490,7 +488,7 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     new_run["n_ok"] = run["n_ok"] + go.astype(jnp.int32)
     if cfg.event_time:
         # the zero crossing of the event's margin between t_{k-1} (> 0) and t_k (<= 0):
-        # t_{k-1} + frac T_c, a differentiable event time (docs/design.md §8)
+        # t_{k-1} + frac T_c, a differentiable event time (design §8)
         frac, prev = _event_fraction(run, margins, ev, fail, st.k)
         new_run["event_frac"] = jnp.where(fail, frac, run["event_frac"])
         new_run.update({k_: jnp.where(go, v_, run[k_]) for k_, v_ in prev.items()})

@@ -416,7 +416,7 @@ def test_tune_run_labels_initial_writes_tuned_scenario_and_notes_resume(tmp_path
     fake = {"best_theta": best, "best_gains": {"K1[0]": 6.0}, "initial_gains": {"K1[0]": 3.0}, "best_loss": 0.5,
             "history": {"loss": np.asarray([1.0, 0.5]), "rollouts": np.asarray([2.0, 4.0])}, "rollouts": 4.0,
             "cost": {"ratio": 2.0, "grad_s": 0.1, "forward_s": 0.05, "measured_ratio": 2.0},
-            "estimator": "mean", "surrogate": "exact law"}
+            "estimator": "mean", "surrogate": "exact law", "training_mode": False}
     row = {c: 1.0 for c in emod.COLUMNS} | {"n": 1, "failures": {}}
     monkeypatch.setattr(pmod, "build_problem", lambda c: Prob())
     monkeypatch.setattr(tmod, "train", lambda *a, **k: fake)

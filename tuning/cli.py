@@ -189,7 +189,7 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
     md.append(f"\n**How the gradient gains were found.** Estimator: {res['estimator']}. Law of the gradient's "
               f"rollouts: {res['surrogate']}"
               + (" (training mode: unfrozen rollouts, total law, smooth failure term)"
-                 if "training = True" in res["surrogate"] else "")
+                 if res["training_mode"] else "")
               + ". Every reported loss, failure and the best iterate are the exact law's.\n")
     md.append(format_compare(cmp))
     md.append(format_tables(tables))

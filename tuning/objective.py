@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.metrics import INT_KEYS, PENALTY_NAMES
+from ftibvs_jax.metrics import INT_KEYS, PENALTY_NAMES, time_softmin_margins
 from ftibvs_jax.sim import DEFAULT_CONTROLLER
 
 from .params import ParamSpec
@@ -74,13 +74,11 @@ HINGE_M0, HINGE_T = 0.5, 0.25
 
 
 def soft_margin(run, control_period):
-    """[...] smooth minimum over time and over the four penalised margins of the normalised
-    margins: -log(sum_k pen_k / T_ok), pen_k = int exp(-margin_k / scale_k) dt (the running
-    penalties of ``sim``; T_ok the integrated time). <= the worst margin + log 4 and >= it
-    minus log(T_ok / dip length); the unfrozen rollout's (training mode) sees every instant."""
-    T_ok = jnp.maximum(run.n_ok, 1).astype(run.ints.dtype) * control_period
-    pens = sum(run.ints[..., INT_KEYS.index(k)] for k in PENALTY_NAMES)
-    return -jnp.log(jnp.maximum(pens, 1e-300) / T_ok)
+    """[...] smooth minimum over the four penalised margins of their soft minima over time
+    (``metrics.time_softmin_margins``): -log(sum_k pen_k / T_ok), pen_k = int exp(-margin_k /
+    scale_k) dt. <= the worst margin + log 4; the unfrozen rollout's (training mode) sees
+    every instant."""
+    return -jax.nn.logsumexp(-time_softmin_margins(run, control_period)[..., :len(PENALTY_NAMES)], axis=-1)
 
 
 def fail_hinge(m):
@@ -101,15 +99,15 @@ class Objective:
             raise ValueError("the tuning objective runs metrics-only rollouts: set sim.record_every = 0")
 
     # -- pure functions (jit/vmap/grad them) -----------------------------------------
+    def rollout_one(self, theta, base_gains, sc, key, controller=DEFAULT_CONTROLLER):
+        """(final SimState, Running) of ONE scenario ``sc`` with the gains of theta."""
+        sc = sc.replace(gains=self.spec.gains_of(theta, base_gains))
+        st, run, _ = fj.rollout(sc, self.cfg, controller, key if self.cfg.noise else None)
+        return st, run
+
     def rollouts(self, theta, base_gains, batch, keys, controller=DEFAULT_CONTROLLER):
         """(final SimState, Running) of every scenario of ``batch`` [B] with the gains of theta."""
-        g = self.spec.gains_of(theta, base_gains)
-        B = jnp.shape(batch.robots.h)[0]
-        gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), g)
-        sc = batch.replace(gains=gb)
-        cfg, ctl = self.cfg, controller
-        st, run, _ = jax.vmap(lambda s, k: fj.rollout(s, cfg, ctl, k if cfg.noise else None))(sc, keys)
-        return st, run
+        return jax.vmap(lambda s, k: self.rollout_one(theta, base_gains, s, k, controller))(batch, keys)
 
     def costs(self, run, scales):
         """Per-scenario costs c_i [...] and their terms [..., len(INT_KEYS)] from the Running
@@ -131,12 +129,10 @@ class Objective:
     def scenario_cost(self, theta, base_gains, sc, scales, key, controller=DEFAULT_CONTROLLER):
         """(c_i, info_i) of ONE scenario ``sc`` (unbatched) with the gains of theta: the
         per-scenario form of ``loss`` (vmap it for per-scenario gradients)."""
-        g = self.spec.gains_of(theta, base_gains)
-        cfg = self.cfg
-        st, run, _ = fj.rollout(sc.replace(gains=g), cfg, controller, key if cfg.noise else None)
+        st, run = self.rollout_one(theta, base_gains, sc, key, controller)
         c, terms = self.costs(run, scales)
         return c, {"cost": c, "status": st.status, "n_ok": run.n_ok, "event_time": st.event_time,
-                   "soft_margin": soft_margin(run, cfg.control_period)}
+                   "soft_margin": soft_margin(run, self.cfg.control_period)}
 
     def loss(self, theta, base_gains, batch, scales, keys, controller=DEFAULT_CONTROLLER):
         """(mean cost, info) with info = per-scenario cost, status, n_ok, ints, mins."""

@@ -309,7 +309,8 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     res = {"finished": finished, "best_theta": np.asarray(best_theta), "best_loss": best_loss,
            "best_gains": spec.values(best_theta), "initial_gains": spec.values(prob.theta0),
            "rollouts": rollouts + (B if finished else 0), "rollouts_per_iter": per_iter, "cost": cost,
-           "history": hist, "problem": prob, "surrogate": cont.describe(), "estimator": est.describe()}
+           "history": hist, "problem": prob, "surrogate": cont.describe(), "estimator": est.describe(),
+           "training_mode": cont.config(obj.cfg, 0).training}
     if finished:
         atomic_write(out / "tuned.json", json.dumps({
             "name": config.name, "best_loss": best_loss, "initial_loss": float(hist["loss"][0]) if len(hist["loss"]) else None,

@@ -47,6 +47,19 @@ class Activation:
     idx2: Array
 
 
+# Obstacle fields of up to UNROLL_MAX obstacles are evaluated one obstacle at a time on
+# scalars (unrolled: the fastest form on XLA:CPU, sim.py's rule 1); larger ones as [N]
+# vectors with reductions over the obstacle axis, so that the program, and its compile
+# time, do not grow with N (issue 22; ``benchmarks/bench_obstacles.py``). Both forms
+# compute the same values (tests/test_core_obstacles_vector.py).
+UNROLL_MAX = 8
+
+
+def vectorised(n: int) -> bool:
+    """Whether a field of ``n`` obstacles takes the vector form (static)."""
+    return n > UNROLL_MAX
+
+
 def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lidar:
     """Geometry of every obstacle relative to Line 0 P(lam) = lam P_f + (1 - lam) P_l.
 
@@ -57,33 +70,39 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
     L2 = ux * ux + uy * uy
     inv_L = safe_div(1.0, jnp.sqrt(L2))
     inv_L2 = safe_div(1.0, L2)
+    if vectorised(obs.radii.shape[-1]):
+        return Lidar(radius=obs.radii, **_readings(obs.centers[:, 0], obs.centers[:, 1], obs.radii,
+                                                   xl, yl, xf, yf, cl, sl, ux, uy, inv_L, inv_L2, segment))
     cols = {k: [] for k in ("lam", "d", "r_jf", "left", "lateral", "offset")}
     # One obstacle at a time on scalars, stacked once at the end: every value is then
     # read at one index only (see the XLA:CPU rule in sim.py), and a consumer's
     # ``li.d[j]`` folds to the j-th scalar (slice of a concatenate).
     for j in range(obs.radii.shape[-1]):
-        cx, cy, rad = obs.centers[j, 0], obs.centers[j, 1], obs.radii[j]
-        wx, wy = cx - xl, cy - yl                  # c - P_l
-        lam = (wx * ux + wy * uy) * inv_L2
-        if segment:
-            lc = jnp.clip(lam, 0.0, 1.0)
-            px, py = wx - lc * ux, wy - lc * uy
-            dist = jnp.sqrt(px * px + py * py)
-        else:
-            dist = jnp.abs(ux * wy - uy * wx) * inv_L
-        fx, fy = cx - xf, cy - yf                  # c - P_f
-        cols["lam"].append(lam)
-        cols["d"].append(dist - rad)
-        cols["r_jf"].append(jnp.sqrt(fx * fx + fy * fy) - rad)
-        # cross(P_l - P_f, c - P_f) > 0  <=>  left of Line 0 looking from R_f to R_l.
-        # (astype, not where(.., 1.0, 0.0): Python floats would be float64 under x64)
-        cross = (-ux) * fy - (-uy) * fx
-        cols["left"].append((cross > 0).astype(lam.dtype))
-        cols["offset"].append(cross * inv_L)
-        # C(P) = -sin(th_l) P_x + cos(th_l) P_y, differences only (rotation invariant).
-        cols["lateral"].append(-sl * fx + cl * fy)
+        r = _readings(obs.centers[j, 0], obs.centers[j, 1], obs.radii[j], xl, yl, xf, yf, cl, sl,
+                      ux, uy, inv_L, inv_L2, segment)
+        for k, v in r.items():
+            cols[k].append(v)
     st = {k: jnp.stack(v) for k, v in cols.items()}
     return Lidar(radius=obs.radii, **st)
+
+
+def _readings(cx, cy, rad, xl, yl, xf, yf, cl, sl, ux, uy, inv_L, inv_L2, segment):
+    """The readings of obstacle(s) (cx, cy, rad): scalars, or [N] vectors."""
+    wx, wy = cx - xl, cy - yl                      # c - P_l
+    lam = (wx * ux + wy * uy) * inv_L2
+    if segment:
+        lc = jnp.clip(lam, 0.0, 1.0)
+        px, py = wx - lc * ux, wy - lc * uy
+        dist = jnp.sqrt(px * px + py * py)
+    else:
+        dist = jnp.abs(ux * wy - uy * wx) * inv_L
+    fx, fy = cx - xf, cy - yf                      # c - P_f
+    # cross(P_l - P_f, c - P_f) > 0  <=>  left of Line 0 looking from R_f to R_l.
+    # (astype, not where(.., 1.0, 0.0): Python floats would be float64 under x64)
+    cross = (-ux) * fy - (-uy) * fx
+    # C(P) = -sin(th_l) P_x + cos(th_l) P_y, differences only (rotation invariant).
+    return {"lam": lam, "d": dist - rad, "r_jf": jnp.sqrt(fx * fx + fy * fy) - rad,
+            "left": (cross > 0).astype(lam.dtype), "lateral": -sl * fx + cl * fy, "offset": cross * inv_L}
 
 
 _KEYS = ("lam", "d", "r_jf", "lateral", "radius")     # the readings a selection picks
@@ -112,7 +131,7 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
     """
     N = li.d.shape[-1]
     if tau > 0.0:
-        order = soft_order(li.d, tau)
+        order = None if vectorised(N) else soft_order(li.d, tau)
         f1, b1, idx1 = soft_select(li, True, bd.delta11, bd.delta12, tau, order)
         f2, b2, idx2 = soft_select(li, False, bd.delta21, bd.delta22, tau, order)
         soft = _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor)
@@ -128,6 +147,8 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
         else:
             cand = (li.lam > 0.0) & (li.lam < 1.0)
         cand = cand & is_side
+        if vectorised(N):
+            return _side_vector(li, cand, d1, d2)
         # argmin of d over the candidates, unrolled over the (static, small) obstacle
         # axis: strict "<" keeps the lowest index on ties. Reductions over that short
         # axis each cost a separate kernel on CPU; this chain fuses with its neighbours.
@@ -149,6 +170,20 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
     f1, b1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
     f2, b2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
     return _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor)
+
+
+def _side_vector(li: Lidar, cand, d1, d2):
+    """``activate``'s side selection over [N] vectors (a field of more than UNROLL_MAX):
+    the least d_j among the candidates (argmin keeps the lowest index on ties, as the
+    unrolled chain's strict "<" does), its readings picked by a one-hot sum."""
+    dm = jnp.where(cand, li.d, jnp.inf)
+    j = jnp.argmin(dm)
+    hit = dm[j] < jnp.inf
+    one = (jnp.arange(li.d.shape[-1]) == j) & hit
+    best = {k: materialize(jnp.sum(jnp.where(one, getattr(li, k), 0.0))) for k in _KEYS}
+    best["d"] = jnp.where(hit, best["d"], jnp.inf)
+    f = smooth_step(best["lam"], -d1, d1) - smooth_step(best["lam"], 1.0, d2)
+    return jnp.where(jnp.any(cand), f, 0.0), best, jnp.where(hit, j, -1).astype(jnp.int32)
 
 
 def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor=0.0):
@@ -207,6 +242,8 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     nor a gradient overflows (a plain P / sum P has a 1 / (sum P)^2 in its derivative).
     """
     N = li.d.shape[-1]
+    if vectorised(N):
+        return _soft_select_vector(li, left, d1, d2, tau)
     order = soft_order(li.d, tau) if order is None else order
     c = tau / RAMP_LENGTH
     tiny = jnp.finfo(li.d.dtype).tiny
@@ -243,6 +280,29 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     best = {k: materialize(sum(w[j] * getattr(li, k)[j] for j in range(N))) for k in _KEYS}
     f = sum(P[j] * ramp[j] for j in range(N))
     return f, best, idx
+
+
+def _soft_select_vector(li: Lidar, left: bool, d1, d2, tau: float):
+    """``soft_select`` over [N] vectors and the [N, N] soft order (more than UNROLL_MAX)."""
+    c = tau / RAMP_LENGTH
+    tiny = jnp.finfo(li.d.dtype).tiny
+    lam = li.lam
+    ramp = smooth_step(lam, -d1, d1) - smooth_step(lam, 1.0, d2)
+    x = li.offset / tau
+    lg_inc = (jax.nn.log_sigmoid(x if left else -x) + jax.nn.log_sigmoid((lam + d1) / (d1 * c))
+              + jax.nn.log_sigmoid((1.0 + d2 - lam) / (d2 * c)))
+    co_inc = -jnp.expm1(lg_inc)
+    D = (li.d[:, None] - li.d[None, :]) / tau           # D[j, k]: order[j, k] = sigmoid(D[j, k])
+    T = jnp.log(jnp.maximum(jax.nn.sigmoid(-D) + jax.nn.sigmoid(D) * co_inc[None, :], tiny))
+    N = lam.shape[-1]
+    lg_P = lg_inc + jnp.sum(jnp.where(jnp.eye(N, dtype=bool), 0.0, T), axis=-1)
+    top = jnp.max(lg_P)
+    P = jnp.exp(lg_P)
+    idx = jnp.where(jnp.sum(P) > 0.5, jnp.argmax(lg_P), -1).astype(jnp.int32)
+    e = jnp.exp(lg_P - jax.lax.stop_gradient(top))
+    w = e / jnp.sum(e)
+    best = {k: materialize(jnp.sum(w * getattr(li, k))) for k in _KEYS}
+    return jnp.sum(P * ramp), best, idx
 
 
 def _term(f, kappa_p, rho, d, r, floor=0.0):

@@ -52,7 +52,7 @@ from .controller import FTIBVSC, Observation
 from .kinematics import (Pose, leader_inputs, pose_from_array, pose_rate, pose_stage, rk4_combine, rk4_held,
                          rk4_leader)
 from .metrics import INT_KEYS, MARGIN_NAMES as MIN_KEYS, MARGIN_SCALES, PENALTY_CAP, PENALTY_SCALES, rms_error
-from .obstacles import Lidar, lidar
+from .obstacles import Lidar, lidar, vectorised
 from .params import Scenario
 
 # Status codes (design §6), in the order they are checked.
@@ -201,10 +201,14 @@ def _margins(tr: Truth, beta, sc: Scenario):
     ml = tr.d_lf - rb.r_l - rb.r_f
     if tr.lidar is not None:
         li = tr.lidar
-        mo = mocc = big
-        for j in range(li.d.shape[-1]):  # unrolled: see obstacles.activate
-            mo = jnp.minimum(mo, li.r_jf[j] - rb.r_f)
-            mocc = jnp.minimum(mocc, jnp.where((li.lam[j] > 0) & (li.lam[j] < 1), li.d[j], jnp.inf))
+        inside = lambda lam, d: jnp.where((lam > 0) & (lam < 1), d, jnp.inf)
+        if vectorised(li.d.shape[-1]):
+            mo, mocc = jnp.min(li.r_jf - rb.r_f), jnp.min(inside(li.lam, li.d))
+        else:
+            mo = mocc = big
+            for j in range(li.d.shape[-1]):  # unrolled: see obstacles.activate
+                mo = jnp.minimum(mo, li.r_jf[j] - rb.r_f)
+                mocc = jnp.minimum(mocc, inside(li.lam[j], li.d[j]))
     else:
         mo = mocc = big
     return tuple(map(materialize, (mb, mf, ml, mo, mocc)))

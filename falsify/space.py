@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.assumption1 import assumption1, leader_path
+from ftibvs_jax.assumption1 import check_leaves
 from sweeps.sampling import broadcast_scenario, build_scenario
 
 
@@ -72,10 +72,8 @@ def check(prob, X: np.ndarray) -> np.ndarray:
     why = np.asarray(fj.check_batch(build_scenario(Lp), prob.cfg), dtype=object)[:B]
     if L[("obstacles", "radii")].shape[1] == 0:
         return why
-    _, px, py, _ = leader_path(L[("robots", "leader0")], L[("leader", "t")], L[("leader", "v")],
-                               L[("leader", "omega")], prob.cfg.duration, prob.path_step)
-    a1 = assumption1(L[("obstacles", "centers")], L[("obstacles", "radii")], px, py, L[("robots", "r_l")],
-                     L[("robots", "r_f")], prob.clearance, prob.separation)
+    # the exact path (as fj.simulate checks it, so a found failure replays), every pair
+    a1 = check_leaves(L, prob.cfg.duration, clearance=prob.clearance, separation=prob.separation, pairs="all").reason
     return np.where(why == "", a1, why)
 
 

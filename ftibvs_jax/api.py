@@ -1,13 +1,17 @@
 """Public entry points: validated, jitted once, single scenario or a batch."""
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
+import warnings
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import assumption1 as _a1
 from .checks import short as _short
 from .config import SimConfig
 from .io import to_frame
@@ -25,7 +29,9 @@ class Result:
     record: dict of [.., R, ...] arrays (see ``rollout``) or None; status: int code(s);
     event_time: time (s) of the first event, nan if none; config: the SimConfig of the run;
     final_instant: the final state as a record row (``sim.final_instant``: the state at
-    t = duration, or the frozen state at the event), also in metrics-only runs.
+    t = duration, or the frozen state at the event), also in metrics-only runs;
+    assumption1: the Assumption 1 reason code ("" = holds; [B] for a batch; None: not
+    checked), kept by ``assumption1="flag"``.
 
     ``named()`` gives every metric by name (``metrics.named``), ``frame()`` a pandas
     DataFrame (one row per scenario, ``io.to_frame``).
@@ -37,6 +43,7 @@ class Result:
     event_time: Any
     config: SimConfig | None = None
     final_instant: dict | None = None
+    assumption1: Any = None
 
     @property
     def status_name(self):
@@ -103,6 +110,41 @@ def _controller(controller):
     return controller
 
 
+class Assumption1Warning(UserWarning):
+    """A scenario whose leader path breaks Assumption 1 was simulated (``assumption1="flag"``)."""
+
+
+_A1_MODE = contextvars.ContextVar("ftibvs_assumption1", default="refuse")
+
+
+@contextlib.contextmanager
+def assumption1_mode(mode: str):
+    """Within the block, ``simulate`` / ``simulate_batch`` called without ``assumption1``
+    use ``mode`` ("refuse" or "flag"; e.g. ``ftibvs compare --assumption1 flag``)."""
+    tok = _A1_MODE.set(_a1.check_mode(mode, "assumption1", ("refuse", "flag")))
+    try:
+        yield
+    finally:
+        _A1_MODE.reset(tok)
+
+
+def check_assumption1(sc, cfg, mode=None) -> np.ndarray:
+    """Assumption 1 along the leader's exact path over the run (``ftibvs_jax.assumption1``):
+    "refuse" raises the ValueError naming the scenario, obstacle and clearance; "flag"
+    warns (``Assumption1Warning``) and returns the reason codes for the Result."""
+    mode = _A1_MODE.get() if mode is None else mode
+    _a1.check_mode(mode, "assumption1", ("refuse", "flag"))
+    chk = _a1.check_scenario(sc, cfg.duration)
+    if mode == "refuse":
+        _a1.refuse(chk, hint="move the obstacle or the leader path, or pass assumption1='flag' to simulate it "
+                              "anyway (ftibvs: --assumption1 flag)")
+    else:
+        for i in np.flatnonzero(~chk.ok):
+            warnings.warn(chk.message(int(i), f"scenario {int(i)}" if chk.reason.size > 1 else "scenario")
+                          + " (assumption1='flag': simulated anyway)", Assumption1Warning, stacklevel=3)
+    return chk.reason
+
+
 def seed_key(seed) -> np.ndarray:
     """Raw key data uint32[2] of an integer seed in [0, 2**64): (seed >> 32, seed & 0xFFFFFFFF),
     the same key as ``jax.random.key(seed)`` with 64-bit JAX (which overflows from 2**63 on
@@ -140,23 +182,32 @@ def _check_key(key, B: int | None):
 
 
 def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=None,
-             validate: bool = True) -> Result:
+             validate: bool = True, assumption1: str | None = None) -> Result:
     """Validate and simulate one scenario (leaves without a batch axis).
 
     controller: a controller object (None = the default FTIBVSC); key: for the sensor
     noise, an int seed in [0, 2**64) (``seed_key``), a typed ``jax.random.key`` or raw key
     data uint32[2] (None = zeros).
     Shapes, types and ``cfg`` are always checked; ``validate=False`` skips only the
-    value checks of ``validate_scenario`` (ranges, Assumption 3).
+    value checks: those of ``validate_scenario`` (ranges, Assumption 3) and Assumption 1.
+    assumption1: what to do when the leader's path over the run passes within r_l of an
+    obstacle, or between two obstacles closer than 2 r_f (Assumption 1,
+    ``ftibvs_jax.assumption1.check``): "refuse" (ValueError naming the obstacle and the
+    clearance found vs required) or "flag" (simulate, warn, ``Result.assumption1`` holds
+    the reason code); None: "refuse", or the mode of an ``assumption1_mode`` block.
     """
     _check_cfg(cfg)
     check_shapes(sc, batched=False)
     controller = _controller(controller)
     if key is not None:
         key = _check_key(key, None)
+    why = None
     if validate:
         validate_scenario(sc, cfg, controller)
-    return _with_final(_to_result(_single(sc, cfg, controller, key, progress=_progress(cfg)), cfg), sc, cfg)
+        why = str(check_assumption1(sc, cfg, assumption1)[0])
+    res = _with_final(_to_result(_single(sc, cfg, controller, key, progress=_progress(cfg)), cfg), sc, cfg)
+    res.assumption1 = why
+    return res
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
@@ -183,19 +234,24 @@ def batch_size(sc: Scenario) -> int:
 
 
 def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, keys=None,
-                   validate: bool = True) -> Result:
+                   validate: bool = True, assumption1: str | None = None) -> Result:
     """Simulate a batched Scenario (every leaf has a leading batch axis B >= 1) in one call.
 
     keys: an int seed (split into B keys), typed keys [B] or raw key data [B, 2]
-    (None = zeros); see ``simulate``.
+    (None = zeros); validate, assumption1: see ``simulate`` (a refusal names the first
+    scenario that breaks Assumption 1).
     """
     _check_cfg(cfg)
     B = batch_size(sc)
     controller = _controller(controller)
+    why = None
     if validate:
         validate_batch(sc, cfg)
+        why = check_assumption1(sc, cfg, assumption1)
     if keys is None:
         keys = jnp.zeros((B, 2), jnp.uint32)
     else:
         keys = _check_key(keys, B)
-    return _with_final(_to_result(_batched(sc, cfg, controller, keys, progress=_progress(cfg)), cfg), sc, cfg)
+    res = _with_final(_to_result(_batched(sc, cfg, controller, keys, progress=_progress(cfg)), cfg), sc, cfg)
+    res.assumption1 = why
+    return res

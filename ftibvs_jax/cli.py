@@ -105,12 +105,16 @@ def cmd_simulate(args):
     if args.seed is not None and not cfg.noise:
         print(f"ftibvs simulate: note: --seed {args.seed} has no effect: {args.scenario} has [sim] noise = false",
               file=sys.stderr)
+    from ftibvs_jax import api
+    if args.assumption1 == "refuse":     # before the folder is claimed
+        api.check_assumption1(sc, cfg, "refuse")
     check_out_dir(args.out)
     from ftibvs_jax.study import claim_folder
     extra = {"gains_file": None if args.gains is None else str(Path(args.gains).resolve())}
     claim_folder(args.out, "simulate", None, {"name": meta.get("name", args.scenario), "seed": args.seed,
                                               "source": args.scenario, **extra})  # refuses another command's folder
-    res, s = run_one(sc, cfg, meta, args.out, figures=not args.no_figures, seed=args.seed, extra=extra)
+    with api.assumption1_mode(args.assumption1):
+        res, s = run_one(sc, cfg, meta, args.out, figures=not args.no_figures, seed=args.seed, extra=extra)
     print(HEADER)
     print(_line(meta.get("name", args.scenario), s))
     print(f"wrote {args.out}/trajectory.npz, summary.json, scenario.toml" + ("" if args.no_figures else " and figures"))
@@ -193,10 +197,14 @@ def cmd_animate(args):
 def cmd_compare(args):
     _setup()
     check_out_dir(args.out)
-    from ftibvs_jax import compare
-    return compare.main(args)
+    from ftibvs_jax import api, compare
+    with api.assumption1_mode(args.assumption1):
+        return compare.main(args)
 
 
+A1_HELP = ("what to do when the leader's path breaks Assumption 1 (passes within r_l of an obstacle, or between "
+           "two obstacles closer than 2 r_f): refuse (default; one error line naming the obstacle and the clearance) "
+           "or flag (simulate anyway, with a warning)")
 GAINS_HELP = ("a gain set: tuned.json of ftibvs-tune (or its folder), a JSON {name: value} object "
               "(names K1, K1[0], ..., k2) or a scenario / [gains] TOML file")
 
@@ -218,6 +226,7 @@ def main(argv=None) -> int:
     s.add_argument("--seed", type=int, help="seed of the sensor noise (scenarios with [sim] noise = true); "
                                             "default: the fixed default key")
     s.add_argument("--no-figures", action="store_true")
+    s.add_argument("--assumption1", choices=("refuse", "flag"), default="refuse", help=A1_HELP)
     add_figure_args(s)
     s.set_defaults(fn=cmd_simulate)
     r = sub.add_parser("reproduce", help="run the paper's scenarios and write every figure")
@@ -245,6 +254,7 @@ def main(argv=None) -> int:
     c.add_argument("--label", action="append", metavar="NAME",
                    help="a label for each --gains, in order (default: the file's name or folder)")
     c.add_argument("--duration", type=float, help="simulated time (s)")
+    c.add_argument("--assumption1", choices=("refuse", "flag"), default="refuse", help=A1_HELP)
     add_figure_args(c)
     c.set_defaults(fn=cmd_compare)
     from ftibvs_jax import design_cli  # `ftibvs design` (boundary design, eq. (31) inverted)

@@ -40,6 +40,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import ftibvs_jax as fj
+from ftibvs_jax import assumption1 as a1
 from ftibvs_jax import metrics
 from ftibvs_jax.study import Progress, atomic_savez, atomic_write, provenance, resume_line
 
@@ -54,6 +55,44 @@ METRIC_NAMES = tuple(f"min_{k}" for k in metrics.MARGIN_NAMES) + (
     "peak_omega", "effort", "ok_time")
 METRIC_COLUMNS = ("status", "status_name", "event_time") + METRIC_NAMES
 _CHUNK_KEYS = ("status", "event_time", "mins", "ints", "peaks", "settle", "final_error", "n_ok")
+A1_DEFAULT = "drop"        # a sweep's default for scenarios that break Assumption 1 (spec key assumption1)
+A1_HINT = ('set assumption1 = "drop" (leave them out and count them) or "flag" (keep and mark them) in the spec, '
+           'or change the distributions')
+
+
+def assumption1_codes(leaves: dict, cfg) -> tuple[np.ndarray, "a1.Check"]:
+    """Reason codes [R] (fixed-width str; "" = holds) of Assumption 1 along each sampled
+    leader path over the run (``ftibvs_jax.assumption1.check``), and the check itself."""
+    chk = a1.check_leaves(leaves, cfg.duration)
+    return np.asarray(chk.reason.astype(str), dtype="U40"), chk
+
+
+def _refuse_a1(chk, idx) -> None:
+    a1.refuse(chk, names=[f"scenario {int(i)} of the sweep" for i in idx],
+              hint=f'assumption1 = "refuse"; {A1_HINT}')
+
+
+def apply_assumption1(table: dict, mode: str) -> dict:
+    """Apply the spec's ``assumption1`` mode to an assembled table (column ``assumption1``:
+    the reason codes): "flag" keeps every row, "drop" leaves out the rows that break it,
+    "refuse" raises. Returns the summary's record {mode, n, broken, by_reason, ok_broken}."""
+    why = np.asarray(table["assumption1"]).astype(str)
+    bad = why != ""
+    st = np.asarray(table["status"])
+    info = {"mode": mode, "n": int(why.size), "broken": int(bad.sum()),
+            "by_reason": {r: int(np.sum(why == r)) for r in a1.REASONS if np.any(why == r)},
+            "ok_broken": int(np.sum(bad & (st == 0)))}
+    if mode == "refuse" and bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"scenario {int(table['index'][i])} of the sweep breaks Assumption 1 ({why[i]}; "
+                         f"{int(bad.sum())} of {why.size} do); assumption1 = \"refuse\"; {A1_HINT}")
+    if mode == "drop" and bad.any():
+        keep = ~bad
+        for k in list(table):
+            v = np.asarray(table[k])
+            if v.ndim and v.shape[0] == why.size:
+                table[k] = v[keep]
+    return info
 
 
 def make_mesh(devices=None) -> Mesh:
@@ -165,6 +204,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     n = check_count("n", spec.n if n is None else n)
     chunk_size = check_count("chunk_size", spec.chunk_size if chunk_size is None else chunk_size)
     plan = SweepPlan(spec)
+    a1_mode = spec.assumption1 or A1_DEFAULT
     if any(c.dtype == "float64" for c in plan.configs) and not jax.config.jax_enable_x64:
         raise ValueError('this sweep runs in float64 (sim.dtype): call jax.config.update("jax_enable_x64", True) '
                          'first (ftibvs-sweep does), or set [sim] dtype = "float32"')
@@ -217,6 +257,9 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
             return None
         cfg = plan.configs[g]
         leaves, params, keys, report = plan.sample(idx)
+        codes, chk = assumption1_codes(leaves, cfg)
+        if a1_mode == "refuse" and not chk.ok.all():
+            _refuse_a1(chk, idx)
         pos = np.concatenate([np.arange(idx.size), np.full(csize - idx.size, idx.size - 1)])
         sc = build_scenario({k: np.asarray(v[pos], np.dtype(cfg.dtype)) for k, v in leaves.items()})
         fn = chunk_function(cfg, mesh)
@@ -232,6 +275,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         part = {k: v[keep] for k, v in part.items()}
         local = pos[rows[keep]]
         part["index"] = idx[local]
+        part["assumption1"] = codes[local]
         part.update({f"p:{k}": v[local] for k, v in params.items()})
         part["hash"] = np.asarray(h)
         part["report"] = np.asarray(json.dumps(report))
@@ -248,9 +292,10 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     table, report = assemble(plan, n, out, csize, h)
     if any(c.dtype == "float32" for c in plan.configs):
         _near_margin(table, plan, out, csize, h, mesh, rc, say)
+    a1_info = apply_assumption1(table, a1_mode)
     store.write_table(out, table)
     atomic_write(out / "sampling.json", summ.json_dumps(report))
-    s = summ.summarize(table, SimpleNamespace(spec=spec, configs=plan.configs, report=report))
+    s = summ.summarize(table, SimpleNamespace(spec=spec, configs=plan.configs, report=report, assumption1=a1_info))
     s["provenance"] = provenance(config=spec.to_dict(), seeds={"seed": spec.seed})
     atomic_write(out / "summary.json", summ.json_dumps(s))
     text = summ.format_summary(s)
@@ -344,6 +389,9 @@ def assemble(plan: SweepPlan, n: int, out: Path, csize: int, h: str) -> tuple[di
                              f"{idx[:4]}...: the folder was written with another chunking")
         group[idx] = g
         reports.append(json.loads(str(ch["report"])))
+        if "assumption1" not in ch:           # a chunk written before the check: check it now
+            ch = dict(ch)
+            ch["assumption1"] = assumption1_codes(plan.sample(idx)[0], plan.configs[g])[0]
         for k, v in ch.items():
             if k in ("hash", "report", "index"):
                 continue
@@ -358,6 +406,7 @@ def assemble(plan: SweepPlan, n: int, out: Path, csize: int, h: str) -> tuple[di
              "control_period": np.asarray([c.control_period for c in cfgs])[group],
              "delay": np.asarray([c.delay for c in cfgs], np.int64)[group]}
     table.update(_metrics_table(data, cfgs, group))
+    table["assumption1"] = np.asarray(data["assumption1"]).astype(object)
     for k, v in params.items():
         if k not in ("control.period", "control.delay"):
             table[k] = v

@@ -31,6 +31,8 @@ TOP_KEYS = {
     "chunk_size": "scenarios per chunk file (default 1024)",
     "on_invalid": '"resample" (default), "keep" or "error" for sampled scenarios that break the checks',
     "max_attempts": "resampling rounds before giving up (default 100)",
+    "assumption1": '"drop" (default), "flag" or "refuse" for scenarios whose leader path breaks Assumption 1 '
+                   '(ftibvs_jax.assumption1)',
     "sim": "SimConfig overrides (record_every is forced to 0)",
     "controller": "name = a shipped controller (ftibvs_jax.baselines: ftibvsc, no_adaptation, no_observer, "
                   "no_obstacles, linear, ibvs), or FTIBVSC options (freeze_h, no_observer, no_obstacles, linear)",
@@ -104,6 +106,7 @@ class SweepSpec:
     actuator: dict | None = None
     obstacle_field: dict | None = None
     recheck: dict | None = None
+    assumption1: str | None = None   # None: "drop" (sweeps.runner); not in the hash (the chunks hold the codes)
     source: str | None = None  # the spec file (base paths resolve relative to it)
 
     # -- derived --------------------------------------------------------------------
@@ -141,7 +144,7 @@ class SweepSpec:
         """Everything that determines the results of scenario i (not n: a larger n keeps the
         first n scenarios; not chunk_size, not the file name)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for k in ("chunk_size", "source", "description", "n"):   # n may grow (prefix-stable sampling)
+        for k in ("chunk_size", "source", "description", "n", "assumption1"):   # n may grow (prefix-stable sampling)
             d.pop(k)
         sc, cfg, _ = self.load_base()
         d["base"] = fj.dumps(sc, cfg)
@@ -201,6 +204,9 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     for k in ("n", "seed", "chunk_size", "max_attempts"):
         if k in kw:
             check_count(k, kw[k], 0 if k == "seed" else 1)
+    if kw.get("assumption1") is not None:
+        from ftibvs_jax.assumption1 import check_mode
+        check_mode(kw["assumption1"])
     if kw.get("on_invalid", "resample") not in ON_INVALID:
         raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {kw['on_invalid']!r}")
     for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field", "recheck"):

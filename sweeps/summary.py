@@ -78,7 +78,37 @@ def summarize(table: dict, sweep=None) -> dict:
     out["per_value"] = per
     if sweep is not None:
         out["sampling"] = sweep.report
+    a1 = getattr(sweep, "assumption1", None)
+    if a1 is None and "assumption1" in table:       # a table read back: its flagged rows
+        why = np.asarray(table["assumption1"]).astype(str)
+        a1 = {"mode": "flag", "n": n, "broken": int(np.sum(why != "")),
+              "by_reason": {r: int(np.sum(why == r)) for r in sorted(set(why.tolist()) - {""})},
+              "ok_broken": int(np.sum((why != "") & ok))}
+    if a1 is not None:
+        a1 = dict(a1)
+        if a1["mode"] == "flag":                    # the success rate of the scenarios that keep it
+            why = np.asarray(table["assumption1"]).astype(str)
+            kk, nn = int(np.sum(ok & (why == ""))), int(np.sum(why == ""))
+            a1["holds"] = {"n": nn, "successes": kk, "success_rate": kk / nn if nn else float("nan"),
+                           "wilson95": list(wilson(kk, nn))}
+        out["assumption1"] = a1
     return out
+
+
+def format_assumption1(a1: dict) -> str | None:
+    """The summary's Assumption 1 line (None when every scenario keeps it)."""
+    if not a1 or not a1.get("broken"):
+        return None
+    why = ", ".join(f"{k} {v}" for k, v in a1["by_reason"].items())
+    head = (f"Assumption 1: {a1['broken']} of {a1['n']} scenarios break it ({why}; the leader's path through or "
+            f"too near an obstacle, ftibvs_jax.assumption1); {a1['ok_broken']} of them ended ok")
+    if a1["mode"] == "drop":
+        return head + (f"; left out of the table and of the success rate (assumption1 = \"drop\"; "
+                       f"\"flag\" keeps and marks them)")
+    h = a1.get("holds", {})
+    rate = (f"; success rate of the {h['n']} that keep it {h['success_rate']:.4f} "
+            f"(Wilson 95% CI {h['wilson95'][0]:.4f} - {h['wilson95'][1]:.4f})") if h.get("n") else ""
+    return head + "; kept and flagged in column assumption1 (counted above)" + rate
 
 
 def _f(x, w=9):
@@ -114,6 +144,9 @@ def format_summary(s: dict) -> str:
         if d.get("n", 0) == 0:
             continue
         lines.append(f"  {c:24s}" + "  ".join(_f(d[k]) for k in ("n", "mean", "q05", "q25", "q50", "q75", "q95")))
+    a1 = format_assumption1(s.get("assumption1"))
+    if a1:
+        lines.insert(2, a1)
     sm = s.get("sampling")
     if sm and sm.get("rejected"):
         rej = ", ".join(f"{k} {v}" for k, v in sorted(sm["rejected"].items(), key=lambda kv: -kv[1]))

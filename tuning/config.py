@@ -28,7 +28,7 @@ OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "lion", "adabelief")
 SCHEDULES = ("constant", "cosine", "warmup_cosine", "exponential")
 CMA_KEYS = {"enabled", "sigma0", "popsize", "budget_factor", "seed", "max_generations"}
 PAPER_KEYS = {"scenarios", "sim"}
-SET_KEYS_FIXED = {"scenarios", "sim", "n", "seed"}
+SET_KEYS_FIXED = {"scenarios", "sim", "n", "seed", "assumption1"}
 
 
 @dataclasses.dataclass

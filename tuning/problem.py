@@ -31,8 +31,31 @@ class ScenarioSet:
         return int(np.shape(self.batch.robots.h)[0])
 
 
+def _assumption1(batch, cfg, mode: str, names) -> tuple[np.ndarray, dict]:
+    """Assumption 1 of a set along each leader path (``ftibvs_jax.assumption1``): the rows
+    to keep and the report entry; "refuse" raises naming the first scenario that breaks it."""
+    from ftibvs_jax import assumption1 as a1
+    a1.check_mode(mode)
+    chk = a1.check_scenario(batch, cfg.duration)
+    if mode == "refuse":
+        a1.refuse(chk, names=names, hint='set assumption1 = "drop" or "flag" in the set\'s table to keep going')
+    keep = chk.ok if mode == "drop" else np.ones(chk.ok.shape, bool)
+    why = chk.reason.astype(str)
+    rep = {"mode": mode, "broken": int((~chk.ok).sum()),
+           "by_reason": {r: int(np.sum(why == r)) for r in a1.REASONS if np.any(why == r)},
+           "dropped": int((~keep).sum()), "flagged": np.flatnonzero(~chk.ok).tolist() if mode == "flag" else []}
+    if not keep.any():
+        raise ValueError(f"every one of the {keep.size} scenarios of the set breaks Assumption 1 "
+                         f"({chk.message(0, str(names[0]))}); nothing left to tune on")
+    return keep, rep
+
+
 def build_set(t: dict, default_seed: int = 0) -> ScenarioSet:
-    """Scenario set from a [train]/[heldout] table: a sweep spec (sweeps.spec) or a fixed list."""
+    """Scenario set from a [train]/[heldout] table: a sweep spec (sweeps.spec) or a fixed list.
+
+    ``assumption1`` (in the table): what to do with scenarios whose leader path breaks
+    Assumption 1: a fixed list refuses them by default, a sampled set drops them (the
+    report's ``assumption1`` counts them); "flag" keeps them."""
     sim = dict(t.get("sim", {}))
     sim.setdefault("checkpoint", True)
     sim["record_every"] = 0
@@ -48,9 +71,12 @@ def build_set(t: dict, default_seed: int = 0) -> ScenarioSet:
         except (TypeError, ValueError) as exc:
             raise ValueError(f"[sim]: {exc}") from None
         batch = fj.stack(scs)
-        n = len(scs)
-        return ScenarioSet(batch, np.zeros((n, 2), np.uint32), cfg, {"scenario": np.arange(n)},
-                           {"n": n, "fixed": list(t["scenarios"])}, fj.FTIBVSC())
+        keep, rep = _assumption1(batch, cfg, t.get("assumption1", "refuse"), [str(s) for s in t["scenarios"]])
+        batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[keep], batch)
+        n = int(keep.sum())
+        return ScenarioSet(batch, np.zeros((n, 2), np.uint32), cfg, {"scenario": np.flatnonzero(keep)},
+                           {"n": n, "fixed": [s for s, k in zip(t["scenarios"], keep) if k], "assumption1": rep},
+                           fj.FTIBVSC())
     from sweeps.build import build_sweep      # the sweeps' spec language, shared (docs/design.md §2)
     from sweeps.spec import load_spec
     d = dict(t)
@@ -63,7 +89,12 @@ def build_set(t: dict, default_seed: int = 0) -> ScenarioSet:
         raise ValueError(f"a tuning scenario set must have one static SimConfig (no [control] "
                          f"variation); this one has {len(sw.configs)}")
     cfg = sw.configs[0].replace(checkpoint=sim["checkpoint"])
-    return ScenarioSet(sw.scenarios, sw.keys, cfg, sw.params, sw.report, sw.controller)
+    keep, rep = _assumption1(sw.scenarios, cfg, spec.assumption1 or "drop",
+                             [f"scenario {i} of the set" for i in range(len(sw.keys))])
+    batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[keep], sw.scenarios)
+    params = {k: np.asarray(v)[keep] for k, v in sw.params.items()}
+    return ScenarioSet(batch, np.asarray(sw.keys)[keep], cfg, params, {**sw.report, "assumption1": rep},
+                       sw.controller)
 
 
 @dataclasses.dataclass(frozen=True)

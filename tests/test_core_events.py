@@ -53,7 +53,8 @@ CASES = {
 def test_status_code_is_produced_and_batch_unaffected(name):
     sc, cfg, ctl, nominal = CASES[name]
     ctl = ctl or fj.FTIBVSC()
-    solo = fj.simulate(sc, cfg, ctl)
+    a1 = "flag" if name == "occlusion" else "refuse"      # its obstacle sits on the leader's path on purpose
+    solo = fj.simulate(sc, cfg, ctl, assumption1=a1)
     assert solo.status_name == name
     assert np.isfinite(solo.event_time) and 0 <= solo.event_time < cfg.duration
     k = int(round(float(solo.event_time) / cfg.control_period))
@@ -67,7 +68,7 @@ def test_status_code_is_produced_and_batch_unaffected(name):
     # Between two nominal scenarios in a batch: they are bit-identical to a batch of
     # nominals (same compiled program) and match their solo runs to round-off.
     nom = fj.simulate(nominal, cfg, ctl)
-    batch = fj.simulate_batch(fj.stack([nominal, sc, nominal]), cfg, ctl)
+    batch = fj.simulate_batch(fj.stack([nominal, sc, nominal]), cfg, ctl, assumption1=a1)
     clean = fj.simulate_batch(fj.stack([nominal, nominal, nominal]), cfg, ctl)
     assert list(batch.status) == [int(nom.status), int(solo.status), int(nom.status)]
     for key in nom.record:

@@ -215,6 +215,58 @@ def _folder_table(p: Path, what: str):
                      f"failures.csv, nor sub-folders holding them)")
 
 
+# older column names of some tables (``ftibvs compare`` folders) -> the metrics.METRICS names
+LEGACY_NAMES = {"rms_m": "rms_error_m", "rms_n": "rms_error_n", "final_m": "final_error_m",
+                "final_n": "final_error_n"}
+
+
+def _status_names(col) -> list | None:
+    """The status names of a column of codes or names (None: not a status column)."""
+    out = []
+    for x in col:
+        if isinstance(x, str) and x in STATUS_NAMES:
+            out.append(x)
+        elif isinstance(x, (int, np.integer, float, np.floating)) and not isinstance(x, (bool, np.bool_)) \
+                and float(x).is_integer() and 0 <= int(x) < len(STATUS_NAMES):
+            out.append(STATUS_NAMES[int(x)])
+        else:
+            return None
+    return out
+
+
+def _numeric(col) -> bool:
+    """An object column of numbers and None only (None becomes NaN)."""
+    seen = False
+    for x in col:
+        if x is None or (isinstance(x, float) and math.isnan(x)):
+            continue
+        if isinstance(x, (bool, np.bool_, str)) or not isinstance(x, (int, float, np.integer, np.floating)):
+            return False
+        seen = True
+    return seen or len(col) > 0
+
+
+def normalise_frame(df):
+    """One vocabulary in every metrics table: the ``metrics.METRICS`` names (``LEGACY_NAMES``
+    renamed), ``status`` a pandas Categorical over ``STATUS_NAMES`` (its code: ``status_code``,
+    int64, equal to ``df.status.cat.codes``; no separate ``status_name``), and NaN rather
+    than None (an object column of numbers and None becomes float64)."""
+    pd = pandas()
+    df = df.rename(columns={k: v for k, v in LEGACY_NAMES.items() if k in df.columns and v not in df.columns})
+    for k in df.columns:
+        if df[k].dtype == object and _numeric(df[k].tolist()):
+            df[k] = pd.to_numeric(df[k].map(lambda x: np.nan if x is None else x), errors="coerce").astype(np.float64)
+    if "status" in df.columns and not isinstance(df["status"].dtype, pd.CategoricalDtype):
+        names = _status_names(df["status"].tolist())
+        if names is not None:
+            at = list(df.columns).index("status")
+            df = df.drop(columns=[c for c in ("status", "status_name", "status_code") if c in df.columns])
+            cat = pd.Categorical(names, categories=list(STATUS_NAMES))
+            df.insert(min(at, len(df.columns)), "status", cat)
+            df.insert(min(at, len(df.columns)) + 1, "status_code", np.asarray(cat.codes, np.int64))
+    return df
+
+
 def _is_result(x) -> bool:
     """A ``Result`` of simulate / simulate_batch (told by its fields: the public API sits
     above this module and imports it)."""
@@ -237,7 +289,10 @@ def to_frame(source, what: str = "metrics", control_period=None):
         Result, a run folder or trajectory.npz).
       control_period: T_c (s) for a bare ``Running``.
     Columns are the names of ``metrics.METRICS`` (units in ``metrics.UNITS``), plus
-    ``status``, ``status_name``, ``event_time`` and the parameter columns of a sweep.
+    ``status`` (a pandas Categorical over ``fj.STATUS_NAMES``, the same in run, compare and
+    sweep tables), ``status_code`` (its int64 code, ``status.cat.codes``), ``event_time``
+    (float64, NaN without an event) and the parameter columns of a sweep
+    (``normalise_frame``: one dtype per column, NaN rather than None).
     ``settle_*`` is inf for "never settled", nan for "no ok instant" (``metrics``).
     Raises ImportError (how to install pandas) without pandas; ValueError for a source it
     cannot read.
@@ -250,16 +305,16 @@ def to_frame(source, what: str = "metrics", control_period=None):
             if source.record is None:
                 raise ValueError("this Result has no record (record_every = 0): simulate with record_every >= 1")
             return pd.DataFrame(record_table(source.record))
-        return pd.DataFrame(metrics_table(source))
+        return normalise_frame(pd.DataFrame(metrics_table(source)))
     if isinstance(source, Running):
         if control_period is None:
             raise ValueError("to_frame of a Running needs control_period (T_c, s)")
         named = source.as_dict(control_period)
-        return pd.DataFrame({k: np.atleast_1d(np.asarray(v, np.float64)) for k, v in named.items()})
+        return normalise_frame(pd.DataFrame({k: np.atleast_1d(np.asarray(v, np.float64)) for k, v in named.items()}))
     if isinstance(source, dict):
         if what == "trajectory" or ("t" in source and "error" in source):
             return pd.DataFrame(record_table(source))
-        return pd.DataFrame({k: np.asarray(v) for k, v in source.items()})
+        return normalise_frame(pd.DataFrame({k: np.asarray(v) for k, v in source.items()}))
     if not isinstance(source, (str, Path)):
         raise ValueError(f"to_frame takes a Result, a Running, a dict or a path, got {type(source).__name__}")
     p = Path(source)
@@ -267,16 +322,17 @@ def to_frame(source, what: str = "metrics", control_period=None):
         raise ValueError(f"{p}: no such file or folder")
     if p.is_dir():
         t = _folder_table(p, what)
-        return t if isinstance(t, pd.DataFrame) else pd.DataFrame(t)
+        t = t if isinstance(t, pd.DataFrame) else pd.DataFrame(t)
+        return t if what == "trajectory" else normalise_frame(t)
     if p.suffix == ".npz":
         with np.load(p) as z:
             d = {k: z[k] for k in z.files}
-        return pd.DataFrame(record_table(d) if "error" in d else d)
+        return pd.DataFrame(record_table(d)) if "error" in d else normalise_frame(pd.DataFrame(d))
     if p.suffix == ".csv":
-        return pd.read_csv(p)
+        return normalise_frame(pd.read_csv(p))
     if p.suffix == ".json":
         s = _read_json(p)
         if isinstance(s, dict) and "status" in s and "min_margins" in s:
-            return pd.DataFrame([summary_row(s)])
-        return pd.DataFrame(s)
+            return normalise_frame(pd.DataFrame([summary_row(s)]))
+        return normalise_frame(pd.DataFrame(s))
     raise ValueError(f"{p}: to_frame reads folders and .npz, .csv or .json files")

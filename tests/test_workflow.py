@@ -218,7 +218,7 @@ def test_to_frame_of_runs_results_and_folders(runs, tmp_path):
     sc, cfg, _ = fj.load("case1")
     res = fj.simulate(sc, cfg.replace(duration=float(DUR)))                # the program of test_compare_gain_sets
     f = res.frame()
-    assert len(f) == 1 and set(metrics.NAMES) <= set(f.columns) and f["status_name"][0] == "ok"
+    assert len(f) == 1 and set(metrics.NAMES) <= set(f.columns) and f["status"][0] == "ok" and f["status_code"][0] == 0
     assert f["settle_m"][0] == np.inf
     assert res.named()["min_leader"] == pytest.approx(float(f["min_leader"][0]))
     tr = res.frame("trajectory")

@@ -2,7 +2,9 @@
 
 On a terminal the line is rewritten in place; otherwise (a log file, CI) a line is written
 at most every ``every`` seconds, and at the end. ``skip_first`` leaves the first update
-(which includes the compile) out of the rate. Hand-written rather than tqdm: it is 60
+(which includes the compile) out of the rate, and is on by default: the
+rate and the ETA appear from the second update on ("rate: measuring" before that), so no
+line shows a rate or an ETA of the compile. Hand-written rather than tqdm: it is 60
 lines, it must also run inside ``jax.debug.callback`` from a compiled rollout, where the
 count arrives as an absolute value (``set``) that restarts when the program is called again.
 """
@@ -18,12 +20,13 @@ class Progress:
     Args:
       total: units to do; label: prefix, e.g. "ftibvs-sweep"; unit: name of a unit;
       done: units already done (resumed runs); enabled: print at all;
-      skip_first: rate from the end of the first update on; every: seconds between lines
+      skip_first: rate from the end of the first update on (default; the first update of a
+        jitted loop holds the compile); False: from the start; every: seconds between lines
         off a terminal; stream: where to write (default sys.stderr).
     """
 
     def __init__(self, total: int, label: str = "", unit: str = "", done: int = 0, enabled: bool = True,
-                 skip_first: bool = False, every: float = 1.0, stream=None):
+                 skip_first: bool = True, every: float = 1.0, stream=None):
         self.total, self.label, self.unit = int(total), label, unit
         self.enabled, self.skip_first, self.every = enabled, skip_first, every
         self.stream = stream if stream is not None else sys.stderr
@@ -62,12 +65,13 @@ class Progress:
         if tty and not final and now - self.last < 0.1:
             return
         self.last = now
-        if final and not rate > 0 and now > self.t0:    # one update only (skip_first): the whole run's rate
-            rate = (done - self.done0) / (now - self.t0)
-        eta = 0.0 if final else (self.total - done) / rate if rate > 0 else float("nan")
         unit = f" {self.unit}" if self.unit else ""
+        if rate > 0:
+            speed = f"{rate:,.1f}{unit}/s, ETA {0.0 if final else (self.total - done) / rate:,.0f} s"
+        else:        # not known yet (the first update holds the compile): neither rate nor ETA
+            speed = "ETA 0 s" if final else "rate: measuring"
         msg = (f"[{self.label}] {done}/{self.total}{unit} ({100.0 * done / max(self.total, 1):5.1f}%), "
-               f"{rate:,.1f}{unit}/s, ETA {eta:,.0f} s, {now - self.t0:,.1f} s" + (f"  {note}" if note else ""))
+               f"{speed}, {now - self.t0:,.1f} s" + (f"  {note}" if note else ""))
         self.stream.write(("\r" + msg + "   ") if tty else msg + "\n")
         self.open = tty
         if final:

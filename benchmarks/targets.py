@@ -52,3 +52,12 @@ def sharded_chunk(name="case2", B=4096, K=100, dtype="float32"):
     f = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
     b = jax.device_put(b, NamedSharding(mesh, P("batch")))
     return f, (b,)
+
+
+def case2_n32_f32():
+    """Case II with 28 far obstacles added (N = 32: the vector form), B = 1024."""
+    from benchmarks.bench_obstacles import field
+    sc, cfg = field(32, np.random.default_rng(32))
+    cfg = cfg.replace(duration=100 * cfg.control_period, record_every=0, dtype="float32")
+    b = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, "float32"), (1024,) + np.shape(x)).copy(), sc)
+    return jax.jit(lambda b: jax.vmap(lambda s: fj.rollout(s, cfg)[0].status)(b)), (b,)

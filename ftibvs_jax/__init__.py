@@ -9,9 +9,15 @@ scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``ro
 ``simulate_batch``, ``validate_scenario``, ``check_batch``), and the modules ``baselines``
 (other controllers), ``metrics`` (the names of every number), ``io`` (run files) and
 ``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
-DataFrame; pandas is optional). Matplotlib (``plotting``, ``animate``) is never imported here.
+DataFrame; pandas is optional), and ``use_cpu_cores`` (``devices``: ``import ftibvs_jax``
+asks JAX for one CPU device per core, and ``simulate_batch`` splits its batch over them).
+Matplotlib (``plotting``, ``animate``) is never imported here.
 """
 from ._version import __version__
+
+from .devices import cpu_cores, default_at_import as _default_devices, use_cpu_cores
+
+_default_devices()      # one CPU device per core, before anything starts JAX (devices.py)
 
 from . import baselines, io, metrics, study
 from .config import SimConfig
@@ -30,5 +36,5 @@ __all__ = [
     "dumps", "load", "read_toml", "unbatched", "STATUS_NAMES", "Running", "SimState", "init_state",
     "rollout", "validate_scenario", "check_batch", "validate_batch", "Result", "simulate",
     "simulate_batch", "stack", "baselines", "io", "metrics", "study", "with_gains", "read_gains", "gain_names",
-    "to_frame",
+    "to_frame", "use_cpu_cores", "cpu_cores",
 ]

@@ -10,6 +10,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import assumption1 as _a1
 from .checks import short as _short
@@ -75,6 +76,22 @@ def _batched_fn(sc, cfg, controller, keys, progress=None):
 
 
 _batched = jax.jit(_batched_fn, static_argnames=("cfg", "progress"))
+
+
+def _run_batched(sc, cfg, controller, keys, progress=None):
+    """``_batched`` with the batch split over the local devices (devices.py): padded to a
+    multiple of the device count with copies of the last scenario, placed one block per
+    device, the padding cut from the result. One device: ``_batched`` as it is."""
+    devs = jax.local_devices()
+    if len(devs) == 1:
+        return _batched(sc, cfg, controller, keys, progress=progress)
+    B = batch_size(sc)
+    pad = -B % len(devs)
+    grow = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+    shard = NamedSharding(Mesh(np.asarray(devs), ("batch",)), PartitionSpec("batch"))
+    sc, keys = jax.device_put(jax.tree_util.tree_map(grow, (sc, jnp.asarray(keys))), shard)
+    out = _batched(sc, cfg, controller, keys, progress=progress)
+    return jax.tree_util.tree_map(lambda x: x[:B], out) if pad else out
 
 
 def _progress(cfg: SimConfig):
@@ -252,6 +269,6 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
         keys = jnp.zeros((B, 2), jnp.uint32)
     else:
         keys = _check_key(keys, B)
-    res = _with_final(_to_result(_batched(sc, cfg, controller, keys, progress=_progress(cfg)), cfg), sc, cfg)
+    res = _with_final(_to_result(_run_batched(sc, cfg, controller, keys, progress=_progress(cfg)), cfg), sc, cfg)
     res.assumption1 = why
     return res

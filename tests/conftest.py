@@ -14,6 +14,11 @@ import sys
 if os.environ.get("FTIBVS_TEST_XLA_OPT") != "1":
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false").strip()
 
+# One CPU device per test process: xdist already runs one worker per core, and the tests'
+# numbers are the same on any device count (tests/test_devices.py checks the default,
+# every core, in a subprocess without this variable).
+os.environ.setdefault("FTIBVS_CPU_DEVICES", "1")
+
 import jax
 
 jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,63 @@
+"""All cores by default (ftibvs_jax/devices.py): ``import ftibvs_jax`` asks for one CPU
+device per core and ``simulate_batch`` splits its batch over them with the same numbers."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+import ftibvs_jax as fj
+from ftibvs_jax import devices
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+CHILD = r"""
+import numpy as np
+import ftibvs_jax as fj, jax
+assert jax.device_count() == fj.cpu_cores(), (jax.devices(), fj.cpu_cores())
+sc, cfg, _ = fj.load("case1")
+cfg = cfg.replace(duration=0.3, record_every=5, dtype="float32")
+h = np.asarray(sc.robots.h) * np.array([1.0, 0.9, 1.1])      # B = 3: padded to the device count
+b = fj.stack([sc.replace(robots=sc.robots.replace(h=x)) for x in h])
+r = fj.simulate_batch(b, cfg)
+one = [fj.simulate(sc.replace(robots=sc.robots.replace(h=x)), cfg) for x in h]
+assert r.status.shape == (3,) and r.record["pixel"].shape[0] == 3
+for i in range(3):
+    assert np.array_equal(r.record["pixel"][i], one[i].record["pixel"]), i
+print("ok", jax.device_count())
+"""
+
+
+def _env(**kw):
+    env = {k: v for k, v in os.environ.items() if k != "FTIBVS_CPU_DEVICES"}
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if "force_host_platform_device_count" not in f)
+    env.update(kw)
+    env["PYTHONPATH"] = ROOT
+    return env
+
+
+@pytest.mark.skipif(devices.cpu_cores() < 2, reason="one core: nothing to split")
+def test_import_takes_every_core_and_batches_split_with_the_same_numbers():
+    p = subprocess.run([sys.executable, "-c", CHILD], env=_env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.split() == ["ok", str(devices.cpu_cores())]
+
+
+def test_env_and_xla_flags_choose_and_a_bad_value_names_the_variable():
+    code = "import ftibvs_jax, jax; print(jax.device_count())"
+    run = lambda **kw: subprocess.run([sys.executable, "-c", code], env=_env(**kw), capture_output=True,
+                                      text=True, timeout=300)
+    assert run(FTIBVS_CPU_DEVICES="1").stdout.strip() == "1"
+    assert run(FTIBVS_CPU_DEVICES="3").stdout.strip() == "3"
+    p = run(FTIBVS_CPU_DEVICES="many")
+    assert p.returncode != 0 and "FTIBVS_CPU_DEVICES must be an integer >= 1" in p.stderr
+
+
+def test_too_late_changes_nothing_and_bad_counts_are_refused():
+    import jax
+    jax.numpy.zeros(1).block_until_ready()         # the backend runs in this process
+    assert fj.use_cpu_cores(2) == 0 and jax.device_count() == 1
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="n must be an integer >= 1"):
+            fj.use_cpu_cores(bad)

@@ -7,6 +7,8 @@ into gradients (0 * inf).
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -63,15 +65,26 @@ def smooth_step(x, a, b):
     return safe_div(g1, g1 + g2)
 
 
+# 2 pi = _TWO_PI_HI + _TWO_PI_LO; the high part has 8 significant bits, so k HI is exact in
+# float32 for |k| < 2^16 (and in float64 far beyond)
+_TWO_PI_HI = 6.28125
+_TWO_PI_LO = 2.0 * math.pi - 6.28125
+
+
 def cos_sin(a):
-    """(cos a, sin a) for the small rotation angles of one RK4 stage.
+    """(cos a, sin a) for the rotation angles of one RK4 stage.
 
     The headings are carried as unit (cos, sin) pairs advanced by rotation, so
     the hot loop calls no sin/cos of the headings themselves (design §4). The
-    angles here are omega*dt-sized; a degree-12 Taylor polynomial of a/16
-    followed by four double-angle steps is exact to ~1e-15 relative for |a| < 8
-    and costs a few multiplies (sin/cos cost 10-30x an exp in XLA on CPU).
+    angles here are omega*dt-sized; after reduction to [-pi, pi] a degree-12 Taylor
+    polynomial of a/16 followed by four double-angle steps is exact to ~1e-15 relative
+    and costs a few multiplies (sin/cos cost 10-30x an exp in XLA on CPU). Any finite
+    angle is accurate to the reduction's rounding (~|a| eps).
     """
+    # reduced to [-pi, pi] first (a - k 2 pi, 2 pi in two parts), so that any angle is
+    # accurate; |a| < pi (every omega dt of the paper's scenarios) is left exactly as it is
+    k = jnp.round(a * (1.0 / (2.0 * math.pi)))
+    a = (a - k * _TWO_PI_HI) - k * _TWO_PI_LO
     x = a * (1.0 / 16.0)
     x2 = x * x
     c = 1.0 + x2 * (-1.0 / 2 + x2 * (1.0 / 24 + x2 * (-1.0 / 720 + x2 * (1.0 / 40320 + x2 * (-1.0 / 3628800 + x2 * (1.0 / 479001600))))))

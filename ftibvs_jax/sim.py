@@ -214,6 +214,26 @@ def _margins(tr: Truth, beta, sc: Scenario):
     return tuple(map(materialize, (mb, mf, ml, mo, mocc)))
 
 
+def _collision(L: Pose, F: Pose, sc: Scenario):
+    """COLLISION_LEADER or COLLISION_OBSTACLE where the discs overlap at these poses (squared
+    distances: no sqrt), else 0; design §6's order."""
+    rb = sc.robots
+    dx, dy = L.x - F.x, L.y - F.y
+    code = jnp.where(dx * dx + dy * dy < (rb.r_l + rb.r_f) ** 2, COLLISION_LEADER, 0)
+    N = sc.n_obstacles
+    if N == 0:
+        return code.astype(jnp.int32)
+    c, r = sc.obstacles.centers, sc.obstacles.radii
+    inside = lambda cx, cy, r_: (cx - F.x) ** 2 + (cy - F.y) ** 2 < (r_ + rb.r_f) ** 2
+    if vectorised(N):
+        hit = jnp.any(inside(c[:, 0], c[:, 1], r))
+    else:
+        hit = inside(c[0, 0], c[0, 1], r[0])
+        for j in range(1, N):
+            hit = hit | inside(c[j, 0], c[j, 1], r[j])
+    return jnp.where(code != 0, code, jnp.where(hit, COLLISION_OBSTACLE, 0)).astype(jnp.int32)
+
+
 def _event(tr: Truth, margins):
     """First event code at this instant (0 = none), checked in design §6's order."""
     mb, mf, ml, mo, mocc = margins
@@ -425,9 +445,15 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     i0 = st.k * S
 
     def sub(j, poses):
-        Lp, Fp = poses
+        Lp, Fp = poses[:2]
         tau = (i0 + j).astype(t_k.dtype) * dt
-        return rk4_leader(Lp, sc.leader, tau, dt), rk4_held(Fp, va, wa, dt)
+        Lp, Fp = rk4_leader(Lp, sc.leader, tau, dt), rk4_held(Fp, va, wa, dt)
+        if len(poses) == 2:
+            return Lp, Fp
+        # a collision at an integration step inside the period (the last one is the next
+        # instant's state, checked there with every event): design §6
+        hit = poses[2]
+        return Lp, Fp, jnp.where((hit == 0) & (j < S - 1), _collision(Lp, Fp, sc), hit)
 
     if cfg.continuous:
         newL, newF, new_int, ev_stage = _rk4_closed_loop(st, (va, wa, new_int), ~go, t_k, sc, cfg, controller, ref)
@@ -437,12 +463,14 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     elif S == 1:
         newL, newF = sub(0, (st.leader, st.follower))
     else:
-        newL, newF = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower))
-    # The integrated state is checked too: the scenario ends as nonfinite at t_k and keeps
-    # its last finite state, instead of carrying inf/nan into the next instant.
-    ev = jnp.where(go & ~_all_finite(newF), NONFINITE, ev)   # (the leader's does not depend on u)
+        newL, newF, hit = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower, jnp.asarray(0, jnp.int32)))
+        ev = jnp.where(go & (hit != 0), hit, ev)
+    # The integrated state is checked too (the leader's: a schedule too fast for dt): the
+    # scenario ends as nonfinite at t_k and keeps its last finite state, instead of carrying
+    # inf/nan into the next instant.
+    ev = jnp.where(go & ~_all_finite((newF, newL)), NONFINITE, ev)
     if cfg.training:   # the first event is recorded; the state goes on while it is finite
-        go = go & _all_finite(newF)
+        go = go & _all_finite((newF, newL))
         fail = alive & (((st.status == OK) & (ev != 0)) | ~go)
         ev = jnp.where(go, ev, NONFINITE)
     else:

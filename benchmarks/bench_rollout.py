@@ -48,6 +48,15 @@ def _contenders(B, dtype, scale, numpy_, numba_, alldev):
         fn, args = (targets.sharded_chunk if alldev else targets.chunk)(name, B=B, K=K, dtype=dtype)
         jax.block_until_ready(fn(*args))
         out[f"jax {name}"] = ((lambda fn=fn, args=args: jax.block_until_ready(fn(*args))), K)
+    if alldev:      # the public API's default (devices.py): fj.simulate_batch, validated, every device
+        import ftibvs_jax as fj
+        sc, cfg, _ = fj.load("case2")
+        cfg = cfg.replace(duration=K * cfg.control_period, record_every=0, dtype=dtype)
+        batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, dtype), (B,) + np.shape(x)).copy(), sc)
+        for tag, val in (("api case2", True), ("api-noval case2", False)):
+            run = lambda val=val: fj.simulate_batch(batch, cfg, validate=val)
+            run()
+            out[tag] = (run, K)
     if numba_:
         try:
             from benchmarks import numba_step
@@ -85,6 +94,7 @@ def worker(sizes, dtype, scale, rounds, numpy_, numba_, alldev):
 
 def _spawn(args, dtype, n_dev=None):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env["FTIBVS_CPU_DEVICES"] = str(n_dev or 1)      # (import ftibvs_jax would take every core)
     if n_dev:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
     cmd = [sys.executable, __file__, "--worker", dtype, "--sizes", *map(str, args.sizes),
@@ -100,6 +110,8 @@ def _spawn(args, dtype, n_dev=None):
 
 def _table(res, sizes, dtypes, title):
     names = ["jax case2", "jax case1", "numba case2", "numpy case2"]
+    if any(":api case2" in k for k in res):
+        names += ["api case2", "api-noval case2"]
     print(title)
     hdr = (f"{'dtype':8s} {'B':>8s} " + " ".join(f"{n:>12s}" for n in names)
            + f" {'case2/numba':>12s} {'case2/case1':>12s} {'case2/numpy':>12s}")

@@ -348,12 +348,14 @@ def main(argv=None) -> int:
         return 2
 
     def body():
-        if args.estimate:
-            run_estimate(prob, args.out, n_final=args.n_final, n_level=args.n_level, levels=args.levels, rho=args.rho,
-                         mc=args.mc, gains=gains, config=config_dict(args.config, over))
-            return 0
-        run(prob, args.out, figures=False if args.no_figures else None, baseline=False if args.no_baseline else None,
-            config=config_dict(args.config, over))
+        from ftibvs_jax.study.files import folder_lock
+        with folder_lock(args.out):     # refuses '' and an unwritable folder; a second run into it stops at once
+            if args.estimate:
+                run_estimate(prob, args.out, n_final=args.n_final, n_level=args.n_level, levels=args.levels,
+                             rho=args.rho, mc=args.mc, gains=gains, config=config_dict(args.config, over))
+                return 0
+            run(prob, args.out, figures=False if args.no_figures else None,
+                baseline=False if args.no_baseline else None, config=config_dict(args.config, over))
         return 0
     return run_main("ftibvs-falsify", body, argv, resumable=False)
 

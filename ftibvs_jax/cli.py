@@ -2,46 +2,17 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from ftibvs_jax.study.files import check_out_dir, check_out_file  # noqa: F401 (the --out checks, shared)
+
 
 def _setup(dtype: str = "float64"):
     import jax
     jax.config.update("jax_enable_x64", True)
-
-
-def check_out_dir(path, flag: str = "--out") -> Path:
-    """Create the output folder ``path`` if needed and check that files can be written in it,
-    BEFORE any simulation runs; a path that is a file, lies under a file, or is not
-    writable is a ValueError naming the flag and the path."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise ValueError(f"{flag} {path}: is a file, not a folder; give a folder path (it is created if needed)")
-    for parent in p.parents:
-        if parent.exists() and not parent.is_dir():
-            raise ValueError(f"{flag} {path}: {parent} is a file, so no folder can be created under it; "
-                             f"give another folder")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=p, prefix=".write_test_")
-        os.close(fd)
-        os.remove(probe)
-    except OSError as exc:
-        raise ValueError(f"{flag} {path}: cannot write there ({exc.strerror or exc}); give a writable folder") from None
-    return p
-
-
-def check_out_file(path, flag: str = "--out") -> Path:
-    """The same check for an output FILE: its folder must be writable, the path no folder."""
-    p = Path(path)
-    if p.is_dir():
-        raise ValueError(f"{flag} {path}: is a folder; give a file path such as {p / 'run.gif'}")
-    check_out_dir(p.parent if str(p.parent) else ".", flag=f"{flag} {path}: its folder")
-    return p
 
 
 def _load(src: str, args):
@@ -129,6 +100,8 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
     from ftibvs_jax import io, plotting
     out = Path(out)
     results, lines = {}, []
+    from ftibvs_jax.study import claim_folder
+    claim_folder(out, "reproduce", None, {"name": "reproduce", "dtype": dtype})  # refuses a folder it did not write
     runs = [("case1", None), ("case2", None), ("experiment", None), ("case2_k1k2_0", "case2")]
     for name, base in runs:
         print(f"{name} ...", file=sys.stderr, flush=True)

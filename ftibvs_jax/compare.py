@@ -142,18 +142,19 @@ def figures(results, out_dir) -> list[str]:
 
 def main(args) -> int:
     from ftibvs_jax import io
-    from ftibvs_jax.study import atomic_write, provenance
+    from ftibvs_jax.study import atomic_write, claim_folder, provenance
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     gains = getattr(args, "gains", None)
     cases = list(getattr(args, "scenarios", None) or [])
     duration = getattr(args, "duration", None)
     if getattr(args, "label", None) and not gains:
         raise ValueError("--label names the --gains sets: give --gains too")
+    if gains and len(cases) != 1:
+        raise ValueError(f"--gains compares gain sets on ONE scenario: give exactly one SCENARIO, got {len(cases)}")
+    # a folder of its own (run.json kind "compare"): never a user's folder nor another command's
+    claim_folder(out, "compare", None, {"name": "compare", "scenarios": cases, "gains": gains})
     if gains:
-        if len(cases) != 1:
-            raise ValueError(f"--gains compares gain sets on ONE scenario: give exactly one SCENARIO, got {len(cases)}")
         results, label = run_gains(cases[0], gains, args.label, duration), "gains"
     else:
         results, label = run(tuple(cases) or ("case1", "case2"), duration=duration), "controller"

@@ -6,9 +6,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
+from .checks import number, short
 from .design import DELTA_DEFAULTS, apply_to_scenario, design_boundary, desired_pixel
 from .scenarios import NAMES, dumps, parse, read_toml, scenario_path
-from .study.files import atomic_write
+from .study.files import atomic_write, check_out_file
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -52,11 +55,46 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return d
 
 
-def _scenario_doc(src: str) -> dict:
+def _scenario_doc(src: str, flag: str) -> dict:
+    """The parsed scenario file of ``flag`` (--from / --base); its [camera], [robots],
+    [boundary] and [obstacles] must be tables."""
     p = scenario_path(src) if src in NAMES else Path(src)
     if not p.exists():
         raise ValueError(f"no scenario {src!r}: not a shipped name ({', '.join(NAMES)}) and no such file")
-    return read_toml(p)
+    doc = read_toml(p)
+    for t in ("camera", "robots", "boundary", "obstacles"):
+        if t in doc and not isinstance(doc[t], dict):
+            raise ValueError(f"{flag} {src}: [{t}] must be a table, got {type(doc[t]).__name__}")
+    return doc
+
+
+def _num(doc: dict, where: str, table: str, key: str):
+    """``doc``'s ``table.key`` if it is there (a finite number, else a ValueError naming
+    ``where``, the file, and the field), or None."""
+    v = doc.get(table, {}).get(key)
+    return None if v is None else number(f"{where}: {table}.{key}", v)
+
+
+def _nums(doc: dict, where: str, table: str, key: str, shape):
+    """``table.key`` as a list of numbers of ``shape`` ([3] a pose, [N, 2] obstacle centres,
+    None: any length), or None when absent; anything else is a ValueError naming the field."""
+    v = doc.get(table, {}).get(key)
+    if v is None:
+        return None
+    is_num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)
+    rows = v if len(shape) == 2 and isinstance(v, list) else [v]
+    a = None
+    if isinstance(v, list) and all(isinstance(r, list) and all(is_num(x) for x in r) for r in rows):
+        try:
+            a = np.asarray(v, np.float64)
+        except ValueError:                    # ragged rows
+            pass
+    if a is None or a.ndim != len(shape) or any(n not in (None, m) for n, m in zip(shape, a.shape)) \
+            or not np.isfinite(a).all():
+        want = ", ".join("N" if n is None else str(n) for n in shape)
+        raise ValueError(f"{where}: {table}.{key} must be a list of finite numbers of shape [{want}], "
+                         f"got {short(v)}")
+    return a.tolist()
 
 
 def run(args) -> int:
@@ -64,22 +102,27 @@ def run(args) -> int:
 
     Returns 0, or 1 when Assumption 3 fails at the initial poses (then nothing is written).
     """
-    src = _scenario_doc(args.from_) if args.from_ else {}
-    cam, rob, bd = src.get("camera", {}), src.get("robots", {}), src.get("boundary", {})
+    if args.out is not None:
+        check_out_file(args.out, example="designed.toml")   # before any work: not '', not a folder, a writable folder
+    src = _scenario_doc(args.from_, "--from") if args.from_ else {}
+    fw, bw = f"--from {args.from_}", f"--base {args.base}"
+    cam = lambda k: _num(src, fw, "camera", k)
+    rob = lambda k: _num(src, fw, "robots", k)
+    bd = lambda k: _num(src, fw, "boundary", k)
     pick = lambda v, default: default if v is None else v
-    a_m = pick(args.a_m, pick(args.focal, cam.get("a_m")))
-    a_n = pick(args.a_n, pick(args.focal, cam.get("a_n")))
-    width = pick(args.width, 2 * cam["m0"] if "m0" in cam else None)
-    height = pick(args.height, 2 * cam["n0"] if "n0" in cam else None)
+    a_m = pick(args.a_m, pick(args.focal, cam("a_m")))
+    a_n = pick(args.a_n, pick(args.focal, cam("a_n")))
+    width = pick(args.width, None if cam("m0") is None else 2 * cam("m0"))
+    height = pick(args.height, None if cam("n0") is None else 2 * cam("n0"))
     vals = {"a_m": a_m, "a_n": a_n, "width": width, "height": height,
-            "m0": pick(args.m0, cam.get("m0", None if width is None else width / 2)),
-            "n0": pick(args.n0, cam.get("n0", None if height is None else height / 2)),
-            "r_l": pick(args.r_l, rob.get("r_l")), "r_f": pick(args.r_f, rob.get("r_f")), "h": pick(args.h, rob.get("h")),
-            "m_d": args.desired[0] if args.desired else bd.get("m_d"),
-            "n_d": args.desired[1] if args.desired else bd.get("n_d"),
-            "beta_inf_m": args.beta_inf[0] if args.beta_inf else bd.get("beta_inf_m"),
-            "beta_inf_n": args.beta_inf[1] if args.beta_inf else bd.get("beta_inf_n"),
-            "epsilon": pick(args.epsilon, bd.get("epsilon"))}
+            "m0": pick(args.m0, pick(cam("m0"), None if width is None else width / 2)),
+            "n0": pick(args.n0, pick(cam("n0"), None if height is None else height / 2)),
+            "r_l": pick(args.r_l, rob("r_l")), "r_f": pick(args.r_f, rob("r_f")), "h": pick(args.h, rob("h")),
+            "m_d": args.desired[0] if args.desired else bd("m_d"),
+            "n_d": args.desired[1] if args.desired else bd("n_d"),
+            "beta_inf_m": args.beta_inf[0] if args.beta_inf else bd("beta_inf_m"),
+            "beta_inf_n": args.beta_inf[1] if args.beta_inf else bd("beta_inf_n"),
+            "epsilon": pick(args.epsilon, bd("epsilon"))}
     flag = {"a_m": "--focal or --a-m", "a_n": "--focal or --a-n", "width": "--width", "height": "--height",
             "m0": "--m0", "n0": "--n0", "r_l": "--r-l", "r_f": "--r-f", "h": "--h", "m_d": "--desired or --desired-at",
             "n_d": "--desired or --desired-at", "beta_inf_m": "--beta-inf", "beta_inf_n": "--beta-inf", "epsilon": "--epsilon"}
@@ -94,16 +137,20 @@ def run(args) -> int:
         raise ValueError(f"ftibvs design needs {', '.join(missing)} (or --from SCENARIO to take them from a file)")
     # the box and beta(0) are re-derived unless given explicitly (a --from file's box is not copied)
     box = {k: getattr(args, k) for k in ("m_min", "m_max", "n_min", "n_max")}
-    deltas = {k: bd[k] for k in DELTA_DEFAULTS if k in bd}
+    deltas = {k: bd(k) for k in DELTA_DEFAULTS if bd(k) is not None}
     # Assumption 3 is checked where the scenario will start: the given poses, else those of
     # --from, else those of --base (with that file's obstacles)
-    base = _scenario_doc(args.base) if args.base else {}
-    leader0 = pick(args.leader0, pick(rob.get("leader0"), base.get("robots", {}).get("leader0")))
-    follower0 = pick(args.follower0, pick(rob.get("follower0"), base.get("robots", {}).get("follower0")))
+    base = _scenario_doc(args.base, "--base") if args.base else {}
+    pose = lambda k: pick(getattr(args, k), pick(_nums(src, fw, "robots", k, (3,)), _nums(base, bw, "robots", k, (3,))))
+    leader0, follower0 = pose("leader0"), pose("follower0")
     obstacles = None
-    if (base or src).get("obstacles", {}).get("radii"):
-        ob = (base or src)["obstacles"]
-        obstacles = (ob["centers"], ob["radii"])
+    ob, ow = (base, bw) if args.base else (src, fw)
+    radii = _nums(ob, ow, "obstacles", "radii", (None,))
+    if radii:
+        centers = _nums(ob, ow, "obstacles", "centers", (len(radii), 2))
+        if centers is None:
+            raise ValueError(f"{ow}: obstacles.centers is missing (one [x, y] per radius)")
+        obstacles = (centers, radii)
     if leader0 is None or follower0 is None:
         leader0 = follower0 = None
     des = design_boundary(**vals, **box, beta0=args.beta0, allow_below_collision=args.allow_below_collision,
@@ -118,7 +165,10 @@ def run(args) -> int:
         doc = apply_to_scenario(base, des, camera=camera, robots=robots)
         if "camera_model" in base:
             doc["camera_model"] = dict(doc["camera"])
-        sc, cfg, meta = parse(doc)
+        try:
+            sc, cfg, meta = parse(doc)
+        except ValueError as exc:
+            raise ValueError(f"{bw}: {exc}") from None
         meta = dict(meta, description=f"{meta.get('description', '')} [designed by ftibvs design]".strip())
         if args.out:
             meta["name"] = Path(args.out).stem
@@ -127,8 +177,7 @@ def run(args) -> int:
         print(f"not written: {args.out} (Assumption 3 fails at the initial poses; fix them or the design)")
     elif args.out:
         out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(out, text)
+        atomic_write(out, text)           # a unique temporary name, removed if the write fails
         print(f"wrote {out}")
     else:
         print(text, end="")

@@ -1,15 +1,16 @@
 """Writing a replay: GIF frames streamed through Pillow (no system tool), MP4 through
-matplotlib's FFMpegWriter (needs ffmpeg), atomically (a partial file is moved into place)."""
+matplotlib's FFMpegWriter (needs ffmpeg), atomically (a partial file with a unique hidden
+name, ``.NAME.XXXXXXXX.partial.gif``, is moved into place; no other file is touched)."""
 from __future__ import annotations
 
 import math
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 
 from .replay import SUFFIXES
+from .study.files import replacing
 from .study.progress import Progress
 
 # --------------------------------------------------------------------------- writers
@@ -131,20 +132,15 @@ def write(movie, out: Path, fps, progress: bool) -> int:
         writer = _gif_writer_cls()(fps=fps)
     else:
         writer = _ffmpeg_writer_cls()(fps=fps)
-    tmp = out.with_name(out.stem + ".partial" + out.suffix)
     n = movie.n_frames
     bar = Progress(n, out.name, "frames", enabled=progress, every=2.0)
-    try:
-        with writer.saving(movie.fig, str(tmp), movie.fig.dpi):
-            # the background is drawn by the first render, after setup (the mp4 writer may
-            # round the figure size to even pixels)
-            for j in range(n):
-                movie.render(j)
-                writer.grab_frame()
-                bar.update(1)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    # ffmpeg picks the format by the suffix: the temporary name ends in .partial.gif / .mp4
+    with replacing(out, ".partial" + out.suffix) as tmp, writer.saving(movie.fig, str(tmp), movie.fig.dpi):
+        # the background is drawn by the first render, after setup (the mp4 writer may
+        # round the figure size to even pixels)
+        for j in range(n):
+            movie.render(j)
+            writer.grab_frame()
+            bar.update(1)
     bar.close()
     return n

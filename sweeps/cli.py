@@ -7,12 +7,15 @@ n: its chunks are kept). Ctrl-C stops it with one line giving the command that r
 On CPU, ``--devices N`` shards the batch over N host devices (one per core); it must be
 given before JAX initialises, which this CLI does for you (same as
 XLA_FLAGS=--xla_force_host_platform_device_count=N).
+The run owns OUT while it runs (``OUT/.ftibvs.lock``): a second sweep started into the same
+folder stops at once with one line.
 Multi-host: ``--coordinator HOST:PORT --num-processes P --process-id I`` calls
 jax.distributed.initialize in each process (same command otherwise).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 
@@ -49,23 +52,30 @@ def main(argv=None) -> int:
         jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
                                    process_id=a.process_id)
     jax.config.update("jax_enable_x64", True)
+    from ftibvs_jax.study.files import claim_folder, folder_lock, out_path
+
     from .runner import compare_controllers, run_sweep
     from .spec import load_spec
 
     def body():
+        out_path(a.out)
         overrides = {k: v for k, v in (("seed", a.seed), ("sim.duration", a.duration)) if v is not None}
         spec = load_spec(a.spec, overrides)
         names = a.controllers.split(",") if a.controllers else spec.controllers
         kw = dict(chunk_size=a.chunk_size, progress=not a.no_progress, n=a.n, plots=not a.no_plots)
-        if names:
-            compare_controllers(spec, a.out, names, **kw)
-        else:
-            table = run_sweep(spec, a.out, **kw)
-            if a.export_failures:
-                from .export import export_scenarios
-                paths = export_scenarios(spec, f"{a.out}/failures", table=table, max_failures=a.export_failures,
-                                         n=a.n)
-                print("\n".join(["exported:"] + paths))
+        main_proc = jax.process_index() == 0     # the other processes of a jax.distributed run share its lock
+        with folder_lock(a.out) if main_proc else contextlib.nullcontext():
+            if names:
+                if main_proc:       # OUT holds one sweep folder per controller: a kind of its own
+                    claim_folder(a.out, "sweep-controllers", None, {"name": spec.name, "controllers": list(names)})
+                compare_controllers(spec, a.out, names, **kw)
+            else:
+                table = run_sweep(spec, a.out, **kw)
+                if a.export_failures:
+                    from .export import export_scenarios
+                    paths = export_scenarios(spec, f"{a.out}/failures", table=table,
+                                             max_failures=a.export_failures, n=a.n)
+                    print("\n".join(["exported:"] + paths))
     # a ValueError is one line and exit 2; Ctrl-C one line with the command that resumes (exit 130)
     return run_main("ftibvs-sweep", body, argv, resumable=True)
 

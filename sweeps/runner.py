@@ -238,7 +238,8 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     done = store.done_chunks(out)
     if pid == 0:
         for p in store.damaged_parts(out, done):
-            say(f"{p} is damaged (not a readable chunk file: truncated?): moved to {p.name}.damaged, "
+            say(f"{p} is damaged (unreadable, or its SHA-256 is not the one in the chunk index: truncated "
+                f"or altered?): moved to {p.name}.damaged, "
                 "recomputing its chunk")
         done = store.done_chunks(out)
     n_done = sum(idx.size for g, c, idx in plan.chunks(n, csize) if (g, c) in done) if done else 0
@@ -281,7 +282,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         part["report"] = np.asarray(json.dumps(report))
         path = store.part_path(out, g, c, pid, nproc)
         if not path.exists():  # never overwrite a finished part
-            atomic_savez(path, **part)
+            store.write_part(path, part)
         computed += 1
         prog.update(idx.size)
     prog.close()

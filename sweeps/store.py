@@ -9,6 +9,8 @@ Layout of ``OUT``::
                                   scenario indices, the metrics and the sampled
                                   parameters (``p:<column>``) of those scenarios, and
                                   the chunk's sampling report
+    chunks/sha256.p{I}of{P}.txt   the index of process I: one line "FILE SHA256" per part
+                                  it wrote (appended after the part is in place)
     results.csv, results.npz      one row per scenario (written at the end)
     summary.json, summary.txt     success rate, failure causes, quantiles
     sampling.json                 what the sampler rejected and why (written at the end)
@@ -16,10 +18,14 @@ Layout of ``OUT``::
 
 Every file is written to a temporary name and moved into place with ``os.replace``, so
 a killed run leaves either a complete chunk or none; a finished chunk is never rewritten.
+On resume a part is trusted only when it reads as a chunk and its SHA-256 is the one the
+index recorded: a part altered (still loadable, or with an array removed), truncated, or
+missing from the index is moved aside to ``NAME.damaged`` and its chunk recomputed.
 """
 from __future__ import annotations
 
 import glob
+import hashlib
 import os
 import re
 import zipfile
@@ -104,8 +110,46 @@ def remove_chunk(out: Path, g: int, c: int) -> None:
             p.unlink(missing_ok=True)
 
 
-def _readable(p: Path) -> bool:
+def _sha256(p: Path) -> str:
+    h = hashlib.sha256()
+    with open(p, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _index_path(part: Path) -> Path:
+    m = _PART.match(part.name)
+    return part.with_name(f"sha256.p{m.group(3)}of{m.group(4)}.txt")
+
+
+def write_part(path: Path, part: dict) -> None:
+    """Write one chunk part atomically, then append its SHA-256 to its process's index."""
+    path = Path(path)
+    atomic_savez(path, **part)
+    line = f"{path.name} {_sha256(path)}\n"
+    with open(_index_path(path), "a") as fh:
+        fh.write(line)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _index(out: Path) -> dict:
+    """{part file name: SHA-256} from every process's index (the last line of a name wins;
+    a line cut short by a kill is ignored)."""
+    sums = {}
+    for f in sorted((Path(out) / "chunks").glob("sha256.p*of*.txt")):
+        for line in f.read_text().splitlines():
+            name, _, digest = line.partition(" ")
+            if len(digest) == 64:
+                sums[name] = digest
+    return sums
+
+
+def _readable(p: Path, sums: dict) -> bool:
     try:
+        if sums.get(p.name) != _sha256(p):
+            return False
         with np.load(p, allow_pickle=False) as z:
             return {"index", "hash", "status"} <= set(z.files) and z["index"].shape == z["status"].shape
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
@@ -113,15 +157,16 @@ def _readable(p: Path) -> bool:
 
 
 def damaged_parts(out: Path, chunks=None) -> list[Path]:
-    """Move every unreadable part file (of ``chunks``, default all) aside to
-    ``NAME.damaged`` (then its chunk is no longer done and is recomputed); returns them."""
-    bad = []
+    """Move every part file (of ``chunks``, default all) that is unreadable or whose SHA-256
+    is not the one in the index aside to ``NAME.damaged`` (then its chunk is no longer done
+    and is recomputed); returns them."""
+    bad, sums = [], _index(out)
     for gc, byP in _parts(out).items():
         if chunks is not None and gc not in chunks:
             continue
         for files in byP.values():
             for p in files.values():
-                if not _readable(p):
+                if not _readable(p, sums):
                     os.replace(p, p.with_name(p.name + ".damaged"))
                     bad.append(p)
     return bad

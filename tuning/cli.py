@@ -88,12 +88,11 @@ def _resume_note(out: Path, config, iters) -> str | None:
     """'resuming OUT at iteration k of N' when ``out`` holds a checkpoint of this run."""
     from ftibvs_jax.study import resume_line
 
-    from .train import CKPT_FILE
+    from .train import CKPT_FILE, load_checkpoint
     ck = Path(out) / CKPT_FILE
     if not ck.exists():
         return None
-    with np.load(ck) as z:
-        k = int(z["iteration"])
+    k = int(load_checkpoint(ck)["iteration"])
     total = int(iters if iters is not None else config.optimizer()["iters"])
     if k >= total:
         return f"ftibvs-tune: {out} holds the finished gradient run ({k} iterations): evaluating it again"
@@ -228,8 +227,11 @@ def main(argv=None) -> int:
     use_figure_args(a)
 
     def body():
+        from ftibvs_jax.study.files import folder_lock, out_path
+        out_path(a.out)
         config = with_overrides(a.config, a.duration, a.n, a.seed)
-        run(config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
+        with folder_lock(a.out):     # a second run into the same folder stops at once
+            run(config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
         print((Path(a.out) / "results.md").read_text())
         return 0
     return run_main("ftibvs-tune", body, argv, resumable=True)

@@ -143,9 +143,26 @@ def save_checkpoint(path: Path, **arrays):
     atomic_write(path, buf.getvalue())
 
 
-def load_checkpoint(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+CKPT_KEYS = ("iteration", "theta", "rollouts", "best_loss", "best_theta", "scales", "ratio", "measured_ratio",
+             "forward_s", "grad_s", "wall_s")     # what a resumed run reads (and opt_0, opt_1, ...)
+
+
+def load_checkpoint(path: Path, keys=("iteration",)) -> dict:
+    """The arrays of a checkpoint written by ``save_checkpoint``. A file that is not a
+    NumPy .npz archive (or holds pickled objects, or lacks one of ``keys``) is a
+    ValueError naming it; nothing is unpickled."""
+    import zipfile
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            ck = {k: z[k] for k in z.files} if hasattr(z, "files") else {}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        ck = None
+    missing = None if ck is None else [k for k in keys if k not in ck]
+    if ck is None or missing:
+        why = "not a NumPy .npz archive" if ck is None else f"lacks {missing}"
+        raise ValueError(f"{path}: not a checkpoint of ftibvs-tune ({why}); delete it to restart the run from "
+                         f"iteration 0, or choose another --out") from None
+    return ck
 
 
 def _log_header(names, cont=None):
@@ -232,7 +249,7 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
     start, rollouts, best_loss, best_theta = 0, 0.0, math.inf, np.asarray(prob.theta0)
     wall0 = 0.0
     if resume:
-        ck = load_checkpoint(out / CKPT_FILE)
+        ck = load_checkpoint(out / CKPT_FILE, CKPT_KEYS)
         start = int(ck["iteration"])
         theta = jnp.asarray(ck["theta"], dtype)
         leaves, treedef = jax.tree_util.tree_flatten(opt_state)

@@ -4,11 +4,16 @@ against the file, unknown keys refused with the allowed ones named. The one TOML
 from __future__ import annotations
 
 import copy
+import tempfile
 import tomllib
 from pathlib import Path
 
 # the scenarios shipped in ftibvs_jax/scenarios/ (``ftibvs_jax.NAMES``, ``fj.load(name)``)
 SCENARIO_NAMES = ("case1", "case2", "experiment")
+# the top-level keys of a scenario file (``scenarios.META_KEYS``, [sim] and ``params.TABLES``;
+# tests/test_hostile_files.py keeps them equal): a base naming another kind of file is refused
+SCENARIO_KEYS = ("name", "description", "marks", "sim", "camera", "camera_model", "robots", "leader", "obstacles",
+                 "boundary", "gains", "noise")
 
 
 def read_toml(path: str | Path) -> dict:
@@ -62,14 +67,23 @@ def read_config(source, what: str, shipped_dir: Path | None = None) -> tuple[dic
     return read_toml(p), p
 
 
+def _shared(folder: Path) -> bool:
+    """A folder too wide to be a config's tree: the filesystem root, a folder directly
+    under it (/tmp, /home, ...), the temporary folder or the home folder."""
+    return len(folder.parts) <= 2 or folder in (Path(tempfile.gettempdir()).resolve(), Path.home().resolve())
+
+
 def resolve_path(value, source, key: str = "base") -> str:
     """The scenario a config names (``base``, a scenario list entry): a shipped scenario
     name stays as it is; in a config FILE ``source`` a path must be relative, is taken
     relative to the file's folder, must name a ``.toml`` file and must stay inside the
-    tree of the folder above the file's folder (``../scenarios/robot.toml`` beside a
-    ``specs/`` folder is fine; absolute paths and ``../../..`` are refused before anything
-    is opened). A config given as a dict (``source`` None, the Python API) names paths
-    relative to the working directory, without the tree rule.
+    config's tree: the folder above the file's folder (``../scenarios/robot.toml`` beside a
+    ``specs/`` folder is fine), or the file's own folder when the folder above is shared
+    (the filesystem root, a top-level folder such as /tmp, the temporary or home folder),
+    or only the files beside the config when its own folder is shared too (absolute paths
+    and ``../../..`` are refused before anything is opened). The named file must be a
+    scenario (its top-level keys those of a scenario). A config given as a dict (``source``
+    None, the Python API) names paths relative to the working directory, without the rules.
 
     ValueError names ``key`` and the rule; it never shows anything read from the named file.
     """
@@ -82,13 +96,20 @@ def resolve_path(value, source, key: str = "base") -> str:
     if Path(value).is_absolute() or Path(value).drive:
         raise ValueError(f"{key} = {value!r} in {source}: an absolute path is refused in a config file; give the "
                          f"path relative to the file's folder (it may go up one folder: ../scenarios/x.toml)")
-    root = folder.resolve().parent
+    here = folder.resolve()
+    root = next((t for t in (here.parent, here) if not _shared(t)), None)
     target = (folder / value).resolve()
-    if root != target and root not in target.parents:
-        raise ValueError(f"{key} = {value!r} in {source}: the path leaves {root} (a config file may name scenario "
-                         f"files in its own folder's tree or one folder up, e.g. ../scenarios/x.toml); move the "
-                         f"scenario there")
+    inside = target.parent == here if root is None else (root != target and root in target.parents)
+    if not inside:
+        tree = (f"the folder {here} (a shared folder: only the files beside the config)" if root is None
+                else f"{root}")
+        raise ValueError(f"{key} = {value!r} in {source}: the path leaves {tree} (a config file may name scenario "
+                         f"files in its own folder's tree or one folder up, e.g. ../scenarios/x.toml, never in a "
+                         f"shared folder such as / or /tmp); move the scenario there")
     if Path(value).suffix != ".toml":
         raise ValueError(f"{key} = {value!r} in {source}: a scenario file must be a .toml file (or use a shipped "
                          f"name: {', '.join(SCENARIO_NAMES)})")
+    if target.is_file() and not set(read_toml(target)) <= set(SCENARIO_KEYS):
+        raise ValueError(f"{key} = {value!r} in {source}: not a scenario file (it has top-level keys a scenario "
+                         f"does not have; a scenario has {', '.join(SCENARIO_KEYS)})")
     return str(folder / value)

@@ -10,38 +10,65 @@ what identifies the run, "provenance": ``provenance.provenance()`` (package, jax
 versions, backend, git commit, command line, time), ...}. ``claim_folder`` creates it, or
 reopens a folder of the same kind (and fingerprint, where the command resumes), and
 refuses anything else. A resumed run keeps the ``run.json`` (and provenance) of its start.
+Every command that writes a folder claims it (simulate, reproduce, compare, the sweep, its
+``--controllers`` comparison, tune, falsify), so none writes into a user's folder or another
+command's.
+
+Temporary files get unique hidden names (``tempfile.mkstemp``: ``.NAME.XXXXXXXX.tmp``) in the
+destination folder and are removed when the write fails, so no user file beside the output
+is touched. ``folder_lock`` makes a long run (sweep, tune, falsify) own its folder while it
+runs: a second run started into the same folder stops at once.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import socket
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 RUN_FILE = "run.json"
+LOCK_FILE = ".ftibvs.lock"
+
+
+def temp_path(path, suffix: str = ".tmp") -> Path:
+    """A new empty file with a unique hidden name beside ``path`` (``.NAME.XXXXXXXX`` +
+    ``suffix``, created with O_EXCL): it never collides with a user's file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    return Path(tmp)
+
+
+@contextlib.contextmanager
+def replacing(path, suffix: str = ".tmp"):
+    """Yield a temporary path beside ``path``; moved onto ``path`` when the block ends
+    normally, removed when it raises."""
+    tmp = temp_path(path, suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def atomic_write(path, data: bytes | str) -> None:
     """Write ``data`` (str as UTF-8) to ``path`` atomically (temporary file + fsync + os.replace)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
         fh.write(data.encode() if isinstance(data, str) else data)
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def atomic_savez(path, **arrays) -> None:
     """``np.savez`` to ``path`` atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def to_jsonable(o):
@@ -82,28 +109,131 @@ def claim_folder(out, kind: str, fingerprint: str | None = None, info: dict | No
     if out.exists() and not out.is_dir():
         raise ValueError(f"output folder {out} exists and is not a folder")
     marker = out / RUN_FILE
-    if marker.exists():
-        try:
-            old = json.loads(marker.read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"output folder {out}: unreadable {RUN_FILE} ({exc}); choose another --out") from None
-        old_kind = old.get("kind")
-        if old_kind != kind:
-            raise ValueError(f"output folder {out} holds a {old_kind!r} run ({old.get('name')!r}), not a {kind!r} "
-                             f"run: choose another --out")
-        if fingerprint is not None and old.get("fingerprint") != fingerprint:
-            raise ValueError(f"output folder {out} holds another {kind} run ({old.get('name')!r}, fingerprint "
-                             f"{old.get('fingerprint')}) than this one ({(info or {}).get('name')!r}, fingerprint "
-                             f"{fingerprint}); its files are kept: choose another --out or delete the folder")
-        if fingerprint is None:           # a non-resumable run of the same kind: rewrite the marker
-            _write_marker(marker, kind, None, info)
-        return old
-    if out.exists() and any(not p.name.startswith(".") for p in out.iterdir()):
-        raise ValueError(f"output folder {out} is not empty and holds no {RUN_FILE}: not a folder written by an "
-                         f"ftibvs command; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    _write_marker(marker, kind, fingerprint, info)
+    try:
+        if marker.exists():
+            try:
+                old = json.loads(marker.read_text())
+                old = old if isinstance(old, dict) else {}
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"output folder {out}: unreadable {RUN_FILE} ({exc}); choose another --out") from None
+            old_kind = old.get("kind")
+            if old_kind != kind:
+                raise ValueError(f"output folder {out} holds a {old_kind!r} run ({old.get('name')!r}), not a {kind!r} "
+                                 f"run: choose another --out")
+            if fingerprint is not None and old.get("fingerprint") != fingerprint:
+                raise ValueError(f"output folder {out} holds another {kind} run ({old.get('name')!r}, fingerprint "
+                                 f"{old.get('fingerprint')}) than this one ({(info or {}).get('name')!r}, fingerprint "
+                                 f"{fingerprint}); its files are kept: choose another --out or delete the folder")
+            _probe(out)
+            if fingerprint is None:           # a non-resumable run of the same kind: rewrite the marker
+                _write_marker(marker, kind, None, info)
+            return old
+        if out.exists() and any(not p.name.startswith(".") for p in out.iterdir()):
+            raise ValueError(f"output folder {out} is not empty and holds no {RUN_FILE}: not a folder written by an "
+                             f"ftibvs command; choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        _probe(out)
+        _write_marker(marker, kind, fingerprint, info)
+    except OSError as exc:
+        raise _os_error(out, exc) from None
     return None
+
+
+def _os_error(out, exc: OSError, flag: str = "output folder") -> ValueError:
+    return ValueError(f"{flag} {out}: cannot write there ({exc.strerror or exc}); give a writable folder")
+
+
+def _probe(folder: Path) -> None:
+    """Create and remove a file in ``folder``: an OSError when it is not writable."""
+    temp_path(folder / "write_test").unlink()
+
+
+def out_path(value, flag: str = "--out") -> Path:
+    """``value`` as an output path; an empty (or blank) one is a ValueError naming ``flag``
+    (it would write into the working directory)."""
+    if not str(value).strip():
+        raise ValueError(f"{flag}: an empty path is not an output path; give a folder or file name "
+                         f"(use --out . for the working directory)")
+    return Path(value)
+
+
+def check_out_dir(path, flag: str = "--out") -> Path:
+    """Create the output folder ``path`` if needed and check that files can be written in it,
+    BEFORE any simulation runs; an empty path, a path that is a file, lies under a file, or
+    is not writable is a ValueError naming the flag and the path."""
+    p = out_path(path, flag)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{flag} {path}: is a file, not a folder; give a folder path (it is created if needed)")
+    for parent in p.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"{flag} {path}: {parent} is a file, so no folder can be created under it; "
+                             f"give another folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        _probe(p)
+    except OSError as exc:
+        raise _os_error(path, exc, flag) from None
+    return p
+
+
+def check_out_file(path, flag: str = "--out", example: str = "run.gif") -> Path:
+    """The same check for an output FILE: its folder must be writable, the path no folder."""
+    p = out_path(path, flag)
+    if p.is_dir():
+        raise ValueError(f"{flag} {path}: is a folder; give a file path such as {p / example}")
+    check_out_dir(p.parent if str(p.parent) else ".", flag=f"{flag} {path}: its folder")
+    return p
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:                  # e.g. PermissionError: it exists, owned by another user
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def folder_lock(out, flag: str = "--out"):
+    """Own the output folder ``out`` while the block runs: ``out/.ftibvs.lock`` (created
+    with O_EXCL) holds "PID HOST". Another live process's lock is a ValueError at once (two
+    runs into one folder); a lock whose process is gone (same host) is stale and taken over.
+    The folder is created (an empty or unwritable ``out`` is a ValueError naming ``flag``);
+    the lock is removed when the block ends."""
+    out = out_path(out, flag)
+    lock = out / LOCK_FILE
+    me = f"{os.getpid()} {socket.gethostname()}"
+    try:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"{flag} {out}: is a file, not a folder; give a folder path")
+        out.mkdir(parents=True, exist_ok=True)
+        for attempt in range(2):
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+                break
+            except FileExistsError:
+                try:
+                    pid_s, _, host = lock.read_text().strip().partition(" ")
+                    pid = int(pid_s)
+                except (OSError, ValueError):
+                    pid, host = None, "?"
+                if attempt or pid is None or host != socket.gethostname() or _pid_alive(pid):
+                    raise ValueError(f"{flag} {out}: another run is writing this folder (process "
+                                     f"{'?' if pid is None else pid} on {host or '?'}, see {lock}); wait for it to end or choose another --out "
+                                     f"(delete {LOCK_FILE} if no such run is alive)") from None
+                lock.unlink(missing_ok=True)          # stale: its process is gone
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me + "\n")
+    except OSError as exc:
+        raise _os_error(out, exc, flag) from None
+    try:
+        yield out
+    finally:
+        with contextlib.suppress(OSError):
+            if lock.read_text().strip() == me:
+                lock.unlink()
 
 
 def _write_marker(marker: Path, kind: str, fingerprint, info) -> None:

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from .sim import STATUS_NAMES
 
 # Human-readable cause of each non-ok status (design §6).
 EVENT_CAUSES = {
@@ -26,6 +27,9 @@ EVENT_CAUSES = {
 }
 
 REQUIRED_KEYS = ("t", "leader", "follower", "pixel", "beta", "status")
+# the shape of one row of each key a replay draws (f, sel and error are optional)
+ROW_SHAPES = {"t": (), "leader": (3,), "follower": (3,), "pixel": (2,), "beta": (4,), "status": (),
+              "f": (2,), "sel": (2,), "error": (2,)}
 SUFFIXES = (".gif", ".mp4")
 DEFAULT_SIZE = (960, 400)      # px of a single replay
 DEFAULT_CELL = (560, 240)      # px of one cell of a grid
@@ -55,12 +59,25 @@ def _check_record(rec: dict, where: str) -> dict:
     if out["leader"].ndim != 2 or out["leader"].shape[-1] != 3:
         raise ValueError(f"{where}: leader must be [T, 3] (one scenario, not a batch), got shape "
                          f"{out['leader'].shape}; index a batched record first")
-    if out["t"].shape[0] < 1:
+    T = out["t"].shape[0] if out["t"].ndim == 1 else 0
+    if out["t"].ndim == 1 and T < 1:
         raise ValueError(f"{where}: empty trajectory")
-    for k in ("t", "leader", "follower", "pixel"):
-        if out[k].dtype.kind not in "fiu" or out[k].shape[:1] != out["t"].shape[:1]:
-            raise ValueError(f"{where}: trajectory key {k!r} must be numeric with one row per record time "
-                             f"({out['t'].shape[0]}), got dtype {out[k].dtype} shape {out[k].shape}")
+    for k, row in ROW_SHAPES.items():       # every key drawn: its dtype and shape [T, ...]
+        if k not in out:
+            continue
+        integer = k in ("status", "sel")
+        a = out[k]
+        if a.dtype.kind not in ("iu" if integer else "fiu") or a.shape != (T,) + row or not T:
+            want = ", ".join(["T"] + [str(n) for n in row])
+            raise ValueError(f"{where}: trajectory key {k!r} must be {'integer' if integer else 'numeric'} of shape "
+                             f"[{want}], one row per record time (T = {T or '?'}), got dtype "
+                             f"{a.dtype} shape {a.shape}")
+    st = out["status"]
+    bad = np.flatnonzero((st < 0) | (st >= len(STATUS_NAMES)))
+    if bad.size:
+        raise ValueError(f"{where}: trajectory key 'status' holds the unknown status code {int(st[bad[0]])} (row "
+                         f"{int(bad[0])}); the codes are 0..{len(STATUS_NAMES) - 1} "
+                         f"({', '.join(f'{i} {n}' for i, n in enumerate(STATUS_NAMES))})")
     # the rows shown: up to the first event (later rows are frozen copies); beta may be NaN
     # (controllers without boundaries), poses and pixels may not
     ev = _event_row(out["status"])
@@ -71,6 +88,10 @@ def _check_record(rec: dict, where: str) -> dict:
             row = int(np.flatnonzero(bad.reshape(shown, -1).any(-1))[0])
             raise ValueError(f"{where}: trajectory key {k!r} holds NaN or inf (first at row {row}, before any "
                              f"event): not a trajectory ftibvs simulate writes; re-run the simulation")
+    back = np.flatnonzero(np.diff(np.asarray(out["t"][: max(shown, 1)], np.float64)) < 0)
+    if back.size:
+        raise ValueError(f"{where}: trajectory key 't' must not decrease (s), but row {int(back[0]) + 1} is earlier "
+                         f"than row {int(back[0])}")
     return out
 
 

@@ -201,13 +201,15 @@ def folder_lock(out, flag: str = "--out"):
     with O_EXCL) holds "PID HOST". Another live process's lock is a ValueError at once (two
     runs into one folder); a lock whose process is gone (same host) is stale and taken over.
     The folder is created (an empty or unwritable ``out`` is a ValueError naming ``flag``);
-    the lock is removed when the block ends."""
+    the lock is removed when the block ends, and the folders created here too if the block
+    left them empty (a run refused by a later check leaves nothing)."""
     out = out_path(out, flag)
     lock = out / LOCK_FILE
     me = f"{os.getpid()} {socket.gethostname()}"
     try:
         if out.exists() and not out.is_dir():
             raise ValueError(f"{flag} {out}: is a file, not a folder; give a folder path")
+        new = [p for p in (out, *out.parents) if not p.exists()]
         out.mkdir(parents=True, exist_ok=True)
         for attempt in range(2):
             try:
@@ -234,6 +236,8 @@ def folder_lock(out, flag: str = "--out"):
         with contextlib.suppress(OSError):
             if lock.read_text().strip() == me:
                 lock.unlink()
+            for p in new:                     # deepest first; stops at the first one not empty
+                p.rmdir()
 
 
 def _write_marker(marker: Path, kind: str, fingerprint, info) -> None:

@@ -10,7 +10,7 @@ Layout of ``OUT``::
                                   parameters (``p:<column>``) of those scenarios, and
                                   the chunk's sampling report
     chunks/sha256.p{I}of{P}.txt   the index of process I: one line "FILE SHA256" per part
-                                  it wrote (appended after the part is in place)
+                                  it wrote (appended before the part is moved into place)
     results.csv, results.npz      one row per scenario (written at the end)
     summary.json, summary.txt     success rate, failure causes, quantiles
     sampling.json                 what the sampler rejected and why (written at the end)
@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ftibvs_jax.study import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
+from ftibvs_jax.study.files import replacing
 
 MANIFEST = RUN_FILE
 _PART = re.compile(r"^g(\d+)_c(\d+)\.p(\d+)of(\d+)\.npz$")
@@ -124,14 +125,18 @@ def _index_path(part: Path) -> Path:
 
 
 def write_part(path: Path, part: dict) -> None:
-    """Write one chunk part atomically, then append its SHA-256 to its process's index."""
+    """Write one chunk part atomically; its SHA-256 is appended to its process's index
+    before the part is moved into place (a part on disk always has its line)."""
     path = Path(path)
-    atomic_savez(path, **part)
-    line = f"{path.name} {_sha256(path)}\n"
-    with open(_index_path(path), "a") as fh:
-        fh.write(line)
-        fh.flush()
-        os.fsync(fh.fileno())
+    with replacing(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **part)
+            fh.flush()
+            os.fsync(fh.fileno())
+        with open(_index_path(path), "a") as fh:
+            fh.write(f"{path.name} {_sha256(tmp)}\n")
+            fh.flush()
+            os.fsync(fh.fileno())
 
 
 def _index(out: Path) -> dict:

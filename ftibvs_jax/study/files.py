@@ -93,7 +93,8 @@ def claim_folder(out, kind: str, fingerprint: str | None = None, info: dict | No
 
     Args:
       out: the folder.
-      kind: the command writing it ("simulate", "sweep", "tune", "falsify").
+      kind: the command writing it ("simulate", "reproduce", "compare", "sweep",
+        "sweep-controllers", "tune", "falsify", "falsify-estimate").
       fingerprint: what identifies a resumable run (a spec or config hash); None: any run
         of this kind may write the folder again.
       info: more JSON-able fields for ``run.json`` (name, config, seeds, ...); the
@@ -103,7 +104,8 @@ def claim_folder(out, kind: str, fingerprint: str | None = None, info: dict | No
       (the folder was created or was empty, and ``run.json`` was written).
     Raises:
       ValueError when ``out`` is a file, holds a run of another kind or another
-      fingerprint, or is not empty and holds no ``run.json``. Nothing in it is touched then.
+      fingerprint, is not empty and holds no ``run.json``, or cannot be written (an
+      OSError such as PermissionError, as one line). Nothing in it is touched then.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -11,6 +11,7 @@ import numpy as np
 from .checks import real, short as _short
 from .config import SimConfig
 from .study.config import SCENARIO_NAMES as NAMES, read_toml
+from .study.files import atomic_write
 from .params import SHAPES, TABLES, Scenario, as_table, check_shapes, scenario_from_dict, scenario_to_dict
 
 _SIM_KEYS = {f for f in SimConfig.__dataclass_fields__}
@@ -143,12 +144,9 @@ def dumps(sc: Scenario, cfg: SimConfig | None = None, meta: dict | None = None) 
 
 
 def dump(path: str | Path, sc: Scenario, cfg: SimConfig | None = None, meta: dict | None = None) -> None:
-    """Write ``dumps`` atomically to ``path`` (UTF-8)."""
-    path = Path(path)
-    text = dumps(sc, cfg, meta)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    """Write ``dumps`` atomically to ``path`` (UTF-8; a unique temporary name beside it,
+    removed if the write fails: ``study.files.atomic_write``)."""
+    atomic_write(path, dumps(sc, cfg, meta))
 
 
 def unbatched(sc: Scenario, i: int) -> Scenario:

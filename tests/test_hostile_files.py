@@ -74,12 +74,19 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch, capsys):
     before = _listing(tmp_path)
     assert cli.main(["design", "--from", "case1", "--n-min", "175", "--out", str(tmp_path / "dir")]) == 2
     assert "is a folder" in _one_line(capsys.readouterr().err) and _listing(tmp_path) == before
+    # fj.dump (scenario files of every command) leaves a user's <out>.tmp alone
+    (tmp_path / "s.toml.tmp").write_text("mine")
+    fj.dump(tmp_path / "s.toml", *fj.load("case1"))
+    assert (tmp_path / "s.toml.tmp").read_text() == "mine" and fj.load(tmp_path / "s.toml")[0] is not None
+    (tmp_path / "s.toml.tmp").unlink()
+    (tmp_path / "s.toml").unlink()
     # an atomic write that fails at the rename leaves the old file and no temporary one
     (tmp_path / "x.toml").write_text("old")
     monkeypatch.setattr(os, "replace", lambda *a: _boom())
     with pytest.raises(Ran):
         atomic_write(tmp_path / "x.toml", "new")
-    assert (tmp_path / "x.toml").read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["dir", "x.toml"]
+    assert (tmp_path / "x.toml").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir", "x.toml"]
 
 
 # ---------------------------------------------------------------- folders a command owns
@@ -277,7 +284,8 @@ BAD_TABLES = [
     ("camera = [1, 2]\n", r"\[camera\] must be a table, got list"),
     ("[[robots]]\nr_l = 1\n", r"\[robots\] must be a table, got list"),
     ("boundary = 5\n", r"\[boundary\] must be a table, got int"),
-    ('[robots]\nleader0 = "x"\nfollower0 = [0, 0, 0]\n', r"robots.leader0 must be a list of finite numbers of shape \[3\]"),
+    ('[robots]\nleader0 = "x"\nfollower0 = [0, 0, 0]\n', r"robots.leader0 must be a list of finite numbers of "
+                                                     r"shape \[3\]"),
     ("[obstacles]\nradii = [1.0]\ncenters = 5\n", r"obstacles.centers must be a list .* shape \[1, 2\]"),
 ]
 

@@ -225,8 +225,9 @@ def folder_lock(out, flag: str = "--out"):
                     pid, host = None, "?"
                 if attempt or pid is None or host != socket.gethostname() or _pid_alive(pid):
                     raise ValueError(f"{flag} {out}: another run is writing this folder (process "
-                                     f"{'?' if pid is None else pid} on {host or '?'}, see {lock}); wait for it to end or choose another --out "
-                                     f"(delete {LOCK_FILE} if no such run is alive)") from None
+                                     f"{'?' if pid is None else pid} on {host or '?'}, see {lock}); wait for it to "
+                                     f"end or choose another --out (delete {LOCK_FILE} if no such run is alive)"
+                                     ) from None
                 lock.unlink(missing_ok=True)          # stale: its process is gone
         with os.fdopen(fd, "w") as fh:
             fh.write(me + "\n")

@@ -100,7 +100,7 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
     from ftibvs_jax import io, plotting
     out = Path(out)
     results, lines = {}, []
-    from ftibvs_jax.study import claim_folder
+    from ftibvs_jax.study import atomic_write, claim_folder
     claim_folder(out, "reproduce", None, {"name": "reproduce", "dtype": dtype})  # refuses a folder it did not write
     runs = [("case1", None), ("case2", None), ("experiment", None), ("case2_k1k2_0", "case2")]
     for name, base in runs:
@@ -133,7 +133,7 @@ def reproduce(out: str, dtype=None, figures=True) -> dict:
         ax.legend(fontsize=8)
         plotting.save_figure(ax.figure, out / "case2_comparison.png")
     table = HEADER + "\n" + "\n".join(lines) + "\n"
-    (out / "reproduce.md").write_text(table)
+    atomic_write(out / "reproduce.md", table)
     print(table)
     return results
 

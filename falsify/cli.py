@@ -357,7 +357,8 @@ def main(argv=None) -> int:
             run(prob, args.out, figures=False if args.no_figures else None,
                 baseline=False if args.no_baseline else None, config=config_dict(args.config, over))
         return 0
-    return run_main("ftibvs-falsify", body, argv, resumable=False)
+    # an OSError while writing (a read-only folder, a full disk) is one line too
+    return run_main("ftibvs-falsify", body, argv, resumable=False, errors=(ValueError, OSError))
 
 
 if __name__ == "__main__":

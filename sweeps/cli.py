@@ -77,7 +77,8 @@ def main(argv=None) -> int:
                                              max_failures=a.export_failures, n=a.n)
                     print("\n".join(["exported:"] + paths))
     # a ValueError is one line and exit 2; Ctrl-C one line with the command that resumes (exit 130)
-    return run_main("ftibvs-sweep", body, argv, resumable=True)
+    # an OSError while writing (a read-only folder, a full disk) is one line too
+    return run_main("ftibvs-sweep", body, argv, resumable=True, errors=(ValueError, OSError))
 
 
 if __name__ == "__main__":

@@ -175,6 +175,17 @@ def test_read_only_out_is_one_line(tmp_path, capsys, prog, args):
     assert rc == 2 and "cannot write there" in _one_line(capsys.readouterr().err)
 
 
+def test_write_error_during_a_study_is_one_line(tmp_path, monkeypatch, capsys):
+    import sweeps.runner
+    from sweeps.cli import main
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "s" / "chunks"))
+    monkeypatch.setattr(sweeps.runner, "run_sweep", denied)
+    assert main(["case1_calibration", "--out", str(tmp_path / "s")]) == 2
+    assert "Permission denied" in _one_line(capsys.readouterr().err)
+
+
 # ---------------------------------------------------------------- sweep chunks: checksum, lock
 TINY = {"name": "tiny24", "base": "case1", "seed": 5, "n": 2, "chunk_size": 2,
         "sim": {"duration": 0.2, "dtype": "float64"},

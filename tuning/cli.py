@@ -234,7 +234,8 @@ def main(argv=None) -> int:
             run(config, a.out, a.iters, False if a.no_cmaes else None, not a.quiet, not a.no_figures)
         print((Path(a.out) / "results.md").read_text())
         return 0
-    return run_main("ftibvs-tune", body, argv, resumable=True)
+    # an OSError while writing (a read-only folder, a full disk) is one line too
+    return run_main("ftibvs-tune", body, argv, resumable=True, errors=(ValueError, OSError))
 
 
 if __name__ == "__main__":

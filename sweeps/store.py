@@ -20,7 +20,9 @@ Every file is written to a temporary name and moved into place with ``os.replace
 a killed run leaves either a complete chunk or none; a finished chunk is never rewritten.
 On resume a part is trusted only when it reads as a chunk and its SHA-256 is the one the
 index recorded: a part altered (still loadable, or with an array removed), truncated, or
-missing from the index is moved aside to ``NAME.damaged`` and its chunk recomputed.
+missing from the index is moved aside to ``NAME.damaged`` and its chunk recomputed. (A
+folder written before the index existed has no index file: its parts are trusted when
+every array of a part is there with one row per scenario, so its work is not lost.)
 """
 from __future__ import annotations
 
@@ -151,12 +153,20 @@ def _index(out: Path) -> dict:
     return sums
 
 
+# the arrays every part holds (a folder written before the SHA-256 index is checked by them)
+_PART_KEYS = {"index", "hash", "status", "event_time", "mins", "ints", "peaks", "settle", "final_error", "n_ok"}
+
+
 def _readable(p: Path, sums: dict) -> bool:
     try:
-        if sums.get(p.name) != _sha256(p):
-            return False
+        if p.name in sums or _index_path(p).exists():
+            if sums.get(p.name) != _sha256(p):
+                return False
         with np.load(p, allow_pickle=False) as z:
-            return {"index", "hash", "status"} <= set(z.files) and z["index"].shape == z["status"].shape
+            rows = z["index"].shape
+            # an index file records every part of its process: a part with no index file is
+            # one of a folder written before the index, trusted when every array is there
+            return _PART_KEYS <= set(z.files) and all(z[k].shape[:1] == rows for k in _PART_KEYS - {"hash"})
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
         return False
 

@@ -213,6 +213,29 @@ def test_tampered_chunk_is_recomputed(tmp_path, capsys, damage):
         np.testing.assert_array_equal(again[k], first[k], err_msg=k)
 
 
+@pytest.mark.parametrize("damage", [None, "mins removed"])
+def test_folder_without_a_chunk_index_keeps_its_whole_chunks(tmp_path, capsys, damage):
+    # a sweep folder written before the SHA-256 index: complete parts are trusted (no work
+    # lost), a part with an array missing is recomputed
+    from sweeps import run_sweep
+    out = tmp_path / "s"
+    run = lambda: run_sweep(TINY, out, progress=False, plots=False, quiet=False)
+    first = run()
+    for f in (out / "chunks").glob("sha256.*"):
+        f.unlink()
+    part = out / "chunks" / "g000_c000000.p0of1.npz"
+    if damage:
+        z = dict(np.load(part))
+        del z["mins"]
+        np.savez(part, **z)
+    capsys.readouterr()
+    again = run()
+    err = capsys.readouterr().err
+    assert ("is damaged" in err) == bool(damage)
+    for k in first:
+        np.testing.assert_array_equal(again[k], first[k], err_msg=k)
+
+
 def test_second_run_into_a_busy_folder_stops_at_once(tmp_path, monkeypatch, capsys):
     import sweeps.runner
     from sweeps.cli import main

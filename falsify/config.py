@@ -11,10 +11,11 @@ import jax
 import numpy as np
 
 import ftibvs_jax as fj
+from ftibvs_jax import checks
 from ftibvs_jax.checks import number
 from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
-from sweeps.sampling import broadcast_number, parse_path
+from sweeps.sampling import parse_path
 
 from .space import feasibility
 
@@ -108,16 +109,26 @@ class FalsifyProblem:
 def _table(d, where, defaults):
     if d is None:
         d = {}
-    if not isinstance(d, dict):
-        raise ValueError(f"{where} must be a table, got {d!r}")
-    check_keys(f"[{where}]", d, defaults)
+    checks.table(where, d, defaults)
     return {**defaults, **d}
 
 
-def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False):
+def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False, unit=""):
     """``checks.number`` as an int (``integer``) or a float."""
-    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo)
+    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo, unit=unit)
     return int(v) if integer else float(v)
+
+
+def _bound(path, k, v, shape) -> np.ndarray:
+    """bounds.<path>.<k> as a flat float64 array of the path's shape (numbers only, finite)."""
+    a = checks.array(f"bounds.{path}.{k}", v)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"bounds.{path}.{k} must be finite, got {checks.short(v)}")
+    try:
+        return np.broadcast_to(a, shape).reshape(-1)
+    except ValueError:
+        raise ValueError(f"bounds.{path}.{k} has shape {a.shape}, which does not broadcast to the shape "
+                         f"{shape} of {path}") from None
 
 
 def make_layout(base, bounds: dict) -> Layout:
@@ -140,11 +151,8 @@ def make_layout(base, bounds: dict) -> Layout:
         if isinstance(b, (list, tuple)) and len(b) == 2:
             b = {"low": b[0], "high": b[1]}
         if not isinstance(b, dict) or set(b) != {"low", "high"}:
-            raise ValueError(f"bounds.{path} must be [low, high] or {{low = .., high = ..}}, got {b!r}")
-        lo = broadcast_number(f"{path}", "low", b["low"], lp.shape).reshape(-1)
-        hi = broadcast_number(f"{path}", "high", b["high"], lp.shape).reshape(-1)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ValueError(f"bounds.{path}: low and high must be finite")
+            raise ValueError(f"bounds.{path} must be [low, high] or {{low = .., high = ..}}, got {checks.short(b)}")
+        lo, hi = (_bound(path, k, b[k], lp.shape) for k in ("low", "high"))
         if np.any(hi <= lo):
             raise ValueError(f"bounds.{path}: empty range, need high > low, got low = {lo.tolist()}, "
                              f"high = {hi.tolist()}")
@@ -170,20 +178,33 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     (e.g. {"search.starts": 4}). ValueError naming the key for every bad input, and for
     bounds where no sampled start satisfies Assumptions 1-3 (checked here, eagerly)."""
     d, path = read_config(path_or_dict, "falsification config", Path(__file__).parent / "configs")
+    try:
+        return _load(d, path, overrides)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
+def _load(d: dict, path, overrides) -> FalsifyProblem:
+    checks.table("the falsification config", d)
     for k, v in (overrides or {}).items():
         sec, _, key = k.partition(".")
         if key:
-            d.setdefault(sec, {})[key] = v
+            checks.table(sec, d.setdefault(sec, {}))[key] = v
         else:
             d[sec] = v
     check_keys("the falsification config", d, TOP_KEYS)
     if "base" not in d:
         raise ValueError(f"the falsification config needs base = one of {list(fj.NAMES)} or a scenario TOML path")
+    for k in ("name", "description"):
+        if k in d:
+            checks.text(k, d[k])
+    for k in TOP_KEYS - {"name", "description", "base", "seed"}:
+        if d.get(k) is not None:
+            checks.table(k, d[k])
+    seed = checks.seed("seed", d.get("seed", 0))
     base, cfg, meta = fj.load(resolve_path(d["base"], path))
     base = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), base)
     sim = d.get("sim", {}) or {}
-    if not isinstance(sim, dict):
-        raise ValueError("[sim] must be a table of SimConfig fields")
     check_keys("[sim]", sim, set(fj.SimConfig.__dataclass_fields__) - {"record_every", "checkpoint", "smooth_sig", "progress"})
     cfg = cfg.replace(**sim)
     if isinstance(d.get("search"), dict) and "smooth_sig" in d["search"]:
@@ -195,10 +216,7 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     bl = _table(d.get("baseline"), "baseline", BASELINE_KEYS)
     out = _table(d.get("output"), "output", OUTPUT_KEYS)
     periods = s["periods"] if s["periods"] is not None else [cfg.control_period]
-    if not isinstance(periods, (list, tuple)) or not periods:
-        raise ValueError(f"search.periods must be a non-empty list of control periods (s), got {periods!r}")
-    periods = tuple(_number(f"search.periods[{i}]", float(p) if isinstance(p, int) else p, 0.0, strict_lo=True)
-                    for i, p in enumerate(periods))
+    periods = tuple(checks.numbers("search.periods", periods, lo=0.0, strict=True, unit="s: control periods"))
     if len(set(periods)) != len(periods):
         raise ValueError(f"search.periods has duplicates: {list(periods)}")
     for p in periods:                          # SimConfig checks the multiple of dt
@@ -206,12 +224,11 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
     starts = _number("search.starts", s["starts"], 1, integer=True)
     if starts % len(periods):
         raise ValueError(f"search.starts ({starts}) must be a multiple of the number of periods ({len(periods)})")
-    if s["objective"] not in OBJECTIVES:
-        raise ValueError(f"search.objective must be one of {OBJECTIVES}, got {s['objective']!r}")
-    if s["grad_mode"] not in GRAD_MODES:
-        raise ValueError(f"search.grad_mode must be one of {GRAD_MODES}, got {s['grad_mode']!r}")
-    if not isinstance(s["restart"], bool) or not isinstance(bl["enabled"], bool) or not isinstance(out["figures"], bool):
-        raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
+    checks.choice("search.objective", s["objective"], OBJECTIVES)
+    checks.choice("search.grad_mode", s["grad_mode"], GRAD_MODES)
+    for where, v in (("search.restart", s["restart"]), ("baseline.enabled", bl["enabled"]),
+                     ("output.figures", out["figures"])):
+        checks.boolean(where, v)
     sep = a["separation"]
     # the search's surrogate: [surrogate] / [continuation] (ftibvs_jax.continuation), else DEFAULT_SURROGATE
     sur = d.get("surrogate", None if "continuation" in d else DEFAULT_SURROGATE)
@@ -221,14 +238,14 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         base=base, cfg=cfg.exact_law().replace(record_every=0, checkpoint=False, progress=False,
                                                control_period=periods[0]),
         meta=meta, layout=make_layout(base, d.get("bounds")), periods=periods,
-        seed=_number("seed", d.get("seed", 0), 0, integer=True), starts=starts,
+        seed=seed, starts=starts,
         steps=_number("search.steps", s["steps"], 0, integer=True),
         lr=_number("search.lr", s["lr"], 0.0, strict_lo=True),
         grad_mode=s["grad_mode"], objective=s["objective"], temperature=_number("search.temperature", s["temperature"], 0.0, strict_lo=True),
         backtrack=_number("search.backtrack", s["backtrack"], 0, integer=True), restart=s["restart"],
-        clearance=_number("assumptions.clearance", a["clearance"]),
-        separation=None if sep is None else _number("assumptions.separation", sep),
-        path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True),
+        clearance=_number("assumptions.clearance", a["clearance"], unit="m"),
+        separation=None if sep is None else _number("assumptions.separation", sep, 0.0, unit="m"),
+        path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True, unit="s"),
         baseline=bl["enabled"], ratio=_number("baseline.ratio", bl["ratio"], 0.0),
         figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, integer=True),
         continuation=cont)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._types import Array, pytree_dataclass
-from .checks import short as _short
+from .checks import array as _array, short as _short
 
 
 @pytree_dataclass
@@ -157,33 +157,6 @@ TABLES = _CLASSES = {"camera": Camera, "camera_model": Camera, "robots": Robots,
             "obstacles": Obstacles, "boundary": Boundary, "gains": Gains, "noise": Noise}
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
-
-
-def _numeric(name: str, raw, dtype) -> np.ndarray:
-    """``raw`` (a number, nested lists of numbers or a numeric array) as an array of
-    ``dtype``; booleans, strings, tables and ragged lists are a ValueError naming ``name``
-    (np.asarray alone would read ``true`` as 1.0 and ``"1.5"`` as 1.5)."""
-    if isinstance(raw, np.ndarray) or hasattr(raw, "__jax_array__") or type(raw).__module__.startswith("jax"):
-        kind = np.dtype(getattr(raw, "dtype", np.float64)).kind
-        if kind not in "iuf":
-            raise ValueError(f"{name} must be numeric, got an array of dtype {raw.dtype}")
-        return np.asarray(raw, dtype=dtype)
-
-    def ok(x):
-        return _is_number(x) or (isinstance(x, (list, tuple)) and all(ok(y) for y in x))
-    if not ok(raw):
-        raise ValueError(f"{name} must be numeric (a number or a list of numbers, not a boolean, "
-                         f"string or table), got {_short(raw)}")
-    try:
-        return np.asarray(raw, dtype=dtype)
-    except OverflowError:
-        raise ValueError(f"{name}: a number is too large for {np.dtype(dtype).name}, got {_short(raw)}") from None
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a regular (non-ragged) list of numbers, got {_short(raw)}") from None
-
-
 def as_table(name: str, v) -> dict:
     """``v`` if it is a TOML table (a dict), else a ValueError: ``sim = 5`` or ``[[gains]]``
     (an array of tables) where a table belongs."""
@@ -229,7 +202,7 @@ def scenario_from_dict(d: dict, dtype=np.float64) -> Scenario:
             raw = vals[key]
             if table == "obstacles" and key == "centers" and isinstance(raw, (list, tuple)) and len(raw) == 0:
                 raw = np.zeros((0, 2))
-            arr = _numeric(f"{table}.{key}", raw, dtype)
+            arr = _array(f"{table}.{key}", raw, dtype)  # booleans, strings, ragged or deep lists refused
             if len(arr.shape) != len(shape) or any(
                     isinstance(s, int) and s != a for s, a in zip(shape, arr.shape)):
                 raise ValueError(f"{table}.{key} must have shape {shape}, got {arr.shape}")

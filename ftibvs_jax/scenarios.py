@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import real, short as _short
+from .checks import array, real, short as _short
 from .config import SimConfig
 from .study.config import SCENARIO_NAMES as NAMES, read_toml
 from .params import SHAPES, TABLES, Scenario, as_table, check_shapes, scenario_from_dict, scenario_to_dict
@@ -250,12 +250,9 @@ def with_gains(sc: Scenario, gains) -> Scenario:
         want = () if idx else shape
         hint = (f"a list of {want[0]} numbers (the diagonal), or {base}[0] / {base}[1] for one entry" if want
                 else "one number")
-        flat = value if isinstance(value, (list, tuple)) else [value]
-        if any(isinstance(x, (bool, str, np.bool_)) for x in flat):
-            raise ValueError(f"{where}gain {name}: must be {hint}, got {_short(value)}")
-        try:
-            v = np.asarray(value, np.float64)
-        except (TypeError, ValueError):
+        try:   # booleans (np.array([True]) too), strings, tables and deep nesting refused
+            v = array(f"{where}gain {name}", value)
+        except ValueError:
             raise ValueError(f"{where}gain {name}: must be {hint}, got {_short(value)}") from None
         if v.shape != want:
             raise ValueError(f"{where}gain {name}: wrong shape {v.shape}, must be {hint}")

@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
+from ftibvs_jax import checks
 
 SHAPES = fj.SCENARIO_SHAPES
 DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
@@ -195,10 +196,11 @@ def parse_path(path: str, base: fj.Scenario) -> LeafPath:
 
 def broadcast_number(path, name, v, shape):
     """``v`` as float64 broadcast to ``shape``; ValueError naming ``path.name`` otherwise."""
-    try:
-        a = np.asarray(v, np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"vary.{path}.{name} must be numeric, got {v!r}") from None
+    a = checks.array(f"vary.{path}.{name}", v)      # "0.26", false, [0, "5"], deep lists refused
+    # inf is a value only of the actuator limits (no limit), never a distribution parameter
+    inf_ok = name.startswith("values[") and path.split("[")[0].endswith(("v_max", "omega_max"))
+    if np.any(np.isnan(a)) or not (inf_ok or np.all(np.isfinite(a))):
+        raise ValueError(f"vary.{path}.{name} must be finite, got {checks.short(v)}")
     try:
         return np.broadcast_to(a, shape)
     except ValueError:
@@ -211,9 +213,7 @@ def check_dist(path: str, table: Any, shape: tuple = ()) -> dict:
     if not isinstance(table, dict):
         raise ValueError(f"vary.{path} must be a table like {{dist = \"uniform\", low = .., high = ..}}, "
                          f"got {table!r}")
-    dist = table.get("dist")
-    if not isinstance(dist, str) or dist not in DISTS:
-        raise ValueError(f"vary.{path}.dist must be one of {sorted(DISTS)}, got {dist!r}")
+    dist = checks.choice(f"vary.{path}.dist", table.get("dist"), sorted(DISTS))
     allowed = set(DISTS[dist]) | set(_OPTIONAL.get(dist, ())) | {"dist"}
     bad = set(table) - allowed
     if bad:
@@ -243,10 +243,11 @@ def check_dist(path: str, table: Any, shape: tuple = ()) -> dict:
             raise ValueError(f"vary.{path}.values must be a non-empty list, got {vals!r}")
         out["values"] = np.stack([broadcast_number(path, f"values[{i}]", v, shape) for i, v in enumerate(vals)])
         if dist == "choice" and "weights" in table:
-            w = np.asarray(table["weights"], np.float64)
-            if w.shape != (len(vals),) or np.any(w < 0) or not np.sum(w) > 0:
-                raise ValueError(f"vary.{path}.weights must be {len(vals)} numbers >= 0 with a positive sum, "
-                                 f"got {table['weights']!r}")
+            w = np.asarray(checks.numbers(f"vary.{path}.weights", table["weights"], n=len(vals), lo=0.0,
+                                          unit="relative probabilities"), np.float64)
+            if not np.sum(w) > 0 or not np.isfinite(np.sum(w)):
+                raise ValueError(f"vary.{path}.weights must be {len(vals)} finite numbers >= 0 with a positive "
+                                 f"sum, got {checks.short(table['weights'])}")
             out["weights"] = w / w.sum()
     return out
 
@@ -274,9 +275,7 @@ def split_mode(path: str, table: Any) -> tuple[str, Any]:
     """(mode, the distribution table without ``mode``) of one ``[vary]`` entry."""
     if not isinstance(table, dict) or "mode" not in table:
         return "per_element", table
-    mode = table["mode"]
-    if mode not in MODES:
-        raise ValueError(f"vary.{path}.mode must be one of {list(MODES)}, got {mode!r}")
+    mode = checks.choice(f"vary.{path}.mode", table["mode"], MODES)
     return mode, {k: v for k, v in table.items() if k != "mode"}
 
 

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 import ftibvs_jax as fj
+from ftibvs_jax import checks
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
@@ -68,12 +69,16 @@ FIELD_KEYS = {
     "mode": '"replace" (default) the base obstacles, or "add" to them',
     "path_step": "sampling step of the leader's path (s, default 0.05)",
 }
-def check_count(where: str, v, lo: int = 1) -> int:
-    """``v`` if it is an integer in [lo, 2^32] (``n``, ``chunk_size``, ``seed``, ...; booleans
+def check_count(where: str, v, lo: int = 1, hi: int = 2 ** 32) -> int:
+    """``v`` if it is an integer in [lo, hi] (``n``, ``chunk_size``, ...; booleans and floats
     are not integers); else ValueError naming ``where`` and the range."""
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 2 ** 32:
-        raise ValueError(f"{where} must be an integer in [{lo}, 2^32], got {v!r}")
-    return int(v)
+    return checks.integer(where, v, lo=lo, hi=hi)
+
+
+# bounds of the integer keys: (lo, hi, what)
+COUNTS = {"n": (1, 2 ** 32, "scenarios"), "chunk_size": (1, 2 ** 32, "scenarios per chunk file"),
+          "max_attempts": (1, 10_000, "resampling rounds")}
+CONTROLLER_OPTS = ("freeze_h", "no_observer", "no_obstacles", "linear")
 
 
 def as_dist(where: str, v, shape=(), list_is="grid") -> dict:
@@ -129,16 +134,13 @@ class SweepSpec:
 
     def make_controller(self):
         from ftibvs_jax import baselines
-        opts = dict(self.controller)
+        opts = dict(checks.table("controller", self.controller, ("name",) + CONTROLLER_OPTS))
         if "name" in opts:
-            name = opts.pop("name")
+            name = checks.choice("controller.name", opts.pop("name"), tuple(baselines.controllers()))
             if opts:
                 raise ValueError(f"[controller]: give either name or FTIBVSC options, not both ({sorted(opts)})")
             return baselines.get(name)
-        try:
-            return fj.FTIBVSC(**opts)
-        except TypeError as exc:
-            raise ValueError(f"[controller]: {exc}; allowed: name, freeze_h, no_observer, no_obstacles, linear") from None
+        return fj.FTIBVSC(**{k: checks.boolean(f"controller.{k}", v) for k, v in opts.items()})
 
     def canonical(self) -> dict:
         """Everything that determines the results of scenario i (not n: a larger n keeps the
@@ -181,8 +183,7 @@ def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:
     for k, v in (overrides or {}).items():
         table, _, key = k.rpartition(".")
         if table:
-            if not isinstance(d.setdefault(table, {}), dict):
-                raise ValueError(f"cannot override {k}: [{table}] is not a table")
+            checks.table(table, d.setdefault(table, {}))
             d[table][key] = v
         else:
             d[key] = v
@@ -196,31 +197,38 @@ def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:
 
 
 def _parse_spec(d: dict, source) -> SweepSpec:
+    checks.table("the sweep spec", d)
     check_keys("the sweep spec", d, TOP_KEYS)
     if "base" not in d:
         raise ValueError(f"the sweep spec needs 'base' (a shipped scenario {list(fj.NAMES)} or a TOML path)")
     kw = {k: d[k] for k in d}
     kw.setdefault("name", Path(source).stem if source else "sweep")
-    for k in ("n", "seed", "chunk_size", "max_attempts"):
+    for k in ("name", "description"):
         if k in kw:
-            check_count(k, kw[k], 0 if k == "seed" else 1)
+            checks.text(k, kw[k])
+    for k, (lo, hi, what) in COUNTS.items():
+        if k in kw:
+            checks.integer(k, kw[k], lo=lo, hi=hi, what=what)
+    if "seed" in kw:
+        checks.seed("seed", kw["seed"])
+    checks.choice("on_invalid", kw.get("on_invalid", "resample"), ON_INVALID)
     if kw.get("assumption1") is not None:
         from ftibvs_jax.assumption1 import check_mode
         check_mode(kw["assumption1"])
-    if kw.get("on_invalid", "resample") not in ON_INVALID:
-        raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {kw['on_invalid']!r}")
     for k in ("sim", "controller", "vary", "calibration", "noise", "control", "actuator", "obstacle_field", "recheck"):
-        if k in kw and not isinstance(kw[k], dict):
-            raise ValueError(f"[{k}] must be a table, got {kw[k]!r}")
+        if k in kw:
+            checks.table(k, kw[k])
+    from ftibvs_jax import baselines
+    names = tuple(baselines.controllers())
     if not isinstance(kw.get("controllers", []), list):
-        raise ValueError(f"controllers must be a list of controller names, got {kw['controllers']!r}")
+        raise ValueError(f"controllers must be a list of controller names ({', '.join(names)}), "
+                         f"got {checks.short(kw['controllers'])}")
+    for i, c in enumerate(kw.get("controllers", [])):
+        checks.choice(f"controllers[{i}]", c, names)
     spec = SweepSpec(source=source, **kw)
     # eager checks of everything against the base scenario
     sc, cfg, _ = spec.load_base()
     spec.make_controller()
-    from ftibvs_jax import baselines
-    for name in spec.controllers:
-        baselines.get(name)
     if "record_every" in spec.sim and spec.sim["record_every"] != 0:
         raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
     for p, t in spec.vary.items():
@@ -234,8 +242,7 @@ def _parse_spec(d: dict, source) -> SweepSpec:
                                  f"{list(e)} of {lp.table}.{lp.leaf}")
     if spec.calibration is not None:
         check_keys("[calibration]", spec.calibration, CAL_KEYS)
-        if spec.calibration.get("target", "model") not in ("model", "plant"):
-            raise ValueError(f"[calibration].target must be 'model' or 'plant', got {spec.calibration['target']!r}")
+        checks.choice("calibration.target", spec.calibration.get("target", "model"), ("model", "plant"))
         for k, v in spec.calibration.items():
             if k != "target":
                 as_dist(f"calibration.{k}", v, list_is="choice")
@@ -267,40 +274,35 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     if spec.recheck is not None:
         r = spec.recheck
         check_keys("[recheck]", r, RECHECK_KEYS)
-        if not isinstance(r.get("float64", False), bool):
-            raise ValueError(f"recheck.float64 must be true or false, got {r['float64']!r}")
-        d = r.get("delta", 0.2)
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < math.inf):
-            raise ValueError(f"recheck.delta must be a finite number >= 0 (a normalised margin), got {d!r}")
-        if r.get("failures", "ambiguous") not in ("ambiguous", "all"):
-            raise ValueError(f"recheck.failures must be 'ambiguous' or 'all', got {r['failures']!r}")
+        checks.boolean("recheck.float64", r.get("float64", False))
+        checks.number("recheck.delta", r.get("delta", 0.2), lo=0, unit="normalised margin")
+        checks.choice("recheck.failures", r.get("failures", "ambiguous"), ("ambiguous", "all"))
     return spec
 
 
 def _check_field(f: dict, cfg):
     check_keys("[obstacle_field]", f, FIELD_KEYS)
-    c = f.get("count")
-    if not isinstance(c, int) or isinstance(c, bool) or c < 1:
-        raise ValueError(f"obstacle_field.count must be an integer >= 1, got {c!r}")
+    if "count" not in f:
+        raise ValueError("[obstacle_field] needs count (the number of obstacles, an integer >= 1)")
+    checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles")
     as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice")
-    if f.get("placement", "path") not in ("path", "box"):
-        raise ValueError(f"obstacle_field.placement must be 'path' or 'box', got {f['placement']!r}")
-    if f.get("mode", "replace") not in ("replace", "add"):
-        raise ValueError(f"obstacle_field.mode must be 'replace' or 'add', got {f['mode']!r}")
+    checks.choice("obstacle_field.placement", f.get("placement", "path"), ("path", "box"))
+    checks.choice("obstacle_field.mode", f.get("mode", "replace"), ("replace", "add"))
     if f.get("placement", "path") == "box":
-        r = f.get("region")
-        if not (isinstance(r, list) and len(r) == 4 and r[1] > r[0] and r[3] > r[2]):
-            raise ValueError(f"obstacle_field.region must be [xmin, xmax, ymin, ymax] with xmax > xmin and "
+        r = checks.numbers("obstacle_field.region", f.get("region"), n=4, unit="m: xmin, xmax, ymin, ymax")
+        if not (r[1] > r[0] and r[3] > r[2]):
+            raise ValueError(f"obstacle_field.region must be [xmin, xmax, ymin, ymax] (m) with xmax > xmin and "
                              f"ymax > ymin (placement = 'box'), got {r!r}")
-    for k in ("along", "offset"):
+    for k, unit in (("along", "s"), ("offset", "m")):
         if k in f:
-            r = f[k]
-            if not (isinstance(r, list) and len(r) == 2 and r[1] > r[0] and r[0] >= 0):
-                raise ValueError(f"obstacle_field.{k} must be [low, high] with high > low >= 0, got {r!r}")
-    for k in ("clearance", "separation", "path_step"):
-        if k in f and not (isinstance(f[k], (int, float)) and not isinstance(f[k], bool)
-                           and (f[k] > 0 if k == "path_step" else True)):
-            raise ValueError(f"obstacle_field.{k} must be a number{' > 0' if k == 'path_step' else ''}, got {f[k]!r}")
+            r = checks.numbers(f"obstacle_field.{k}", f[k], n=2, lo=0.0, unit=unit)
+            if not r[1] > r[0]:
+                raise ValueError(f"obstacle_field.{k} must be [low, high] ({unit}) with high > low >= 0, got {r!r}")
+    for k in ("clearance", "separation"):
+        if k in f:
+            checks.number(f"obstacle_field.{k}", f[k], lo=0.0, unit="m")
+    if "path_step" in f:
+        checks.number("obstacle_field.path_step", f["path_step"], lo=0.0, strict=True, unit="s")
     if "along" in f and f["along"][0] >= cfg.duration:
         raise ValueError(f"obstacle_field.along starts at {f['along'][0]} s, after the end of the run ({cfg.duration} s)")
 

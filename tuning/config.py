@@ -9,13 +9,14 @@ import json
 from pathlib import Path
 
 import ftibvs_jax as fj
+from ftibvs_jax import checks
 from ftibvs_jax.checks import number as check_number
 from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 
 from .estimators import ESTIMATORS, MIXES, ZO_LAWS, Estimator
-from .objective import GRAD_MODES, make_weights
-from .params import make_spec
+from .objective import GRAD_MODES, WEIGHT_KEYS, make_weights
+from .params import _NAME_RE, GAIN_SIZES, TRANSFORMS, make_spec
 
 TOP_KEYS = {"name", "description", "params", "objective", "train", "heldout", "paper",
             "optimizer", "cmaes", "surrogate", "continuation", "gradient"}
@@ -99,28 +100,34 @@ def check_iters(iters):
 
 
 def _check(raw: dict, source) -> TuneConfig:
+    checks.table("the tuning config", raw)
     check_keys("the tuning config", raw, TOP_KEYS)
     for k in ("params", "objective", "train", "optimizer"):
         if k not in raw:
             raise ValueError(f"the tuning config needs a [{k}] table")
+    for k in ("name", "description"):
+        if k in raw:
+            checks.text(k, raw[k])
     for k in TOP_KEYS - {"name", "description"}:
-        if k in raw and not isinstance(raw[k], dict):
-            raise ValueError(f"[{k}] must be a table")
+        if k in raw:
+            checks.table(k, raw[k])
     # scenario paths relative to the config file
     for k in ("train", "heldout", "paper"):
         t = raw.get(k)
         if t is None:
             continue
-        if not isinstance(t, dict):
-            raise ValueError(f"[{k}] must be a table")
+        if "sim" in t:
+            checks.table(f"{k}.sim", t["sim"])
         if "base" in t:
             t["base"] = resolve_path(t["base"], source, f"{k}.base")
         if "scenarios" in t:
             if not isinstance(t["scenarios"], list):
-                raise ValueError(f"{k}.scenarios must be a list of scenario names or paths")
+                raise ValueError(f"{k}.scenarios must be a list of scenario names or paths, got "
+                                 f"{checks.short(t['scenarios'])}")
             t["scenarios"] = [resolve_path(s, source, f"{k}.scenarios[{i}]") for i, s in enumerate(t["scenarios"])]
     cfg = TuneConfig(name=str(raw.get("name", Path(source).stem if source else "tune")), raw=raw, source=source)
     check_keys("[params]", raw["params"], PARAM_KEYS)
+    _check_params(raw["params"])
     o = cfg.optimizer()
     check_keys("[optimizer]", o, OPT_KEYS)
     if o["name"] not in OPTIMIZERS:
@@ -135,7 +142,7 @@ def _check(raw: dict, source) -> TuneConfig:
     check_number("optimizer.momentum", o["momentum"], lo=0.0, hi=1.0, strict_hi=True)
     check_number("optimizer.warmup", o["warmup"], lo=0, integer=True)
     for k in ("iters", "checkpoint_every"):
-        check_number(f"optimizer.{k}", o[k], lo=1, integer=True)
+        check_number(f"optimizer.{k}", o[k], lo=1, hi=10 ** 9, integer=True, note=" (optimizer steps)")
     check_number("optimizer.cost_ratio", o["cost_ratio"], lo=0.0,
                  note=" (rollouts a gradient step is counted as; 0 = the measured wall-time ratio)")
     _check_gradient(cfg)
@@ -150,22 +157,74 @@ def _check(raw: dict, source) -> TuneConfig:
     check_number("cmaes.popsize", c["popsize"], lo=0, integer=True, note=" (0 = pycma's default 4 + 3 ln D)")
     if c["popsize"] == 1:
         raise ValueError("cmaes.popsize must be 0 (pycma's default 4 + 3 ln D) or >= 2, got 1")
-    check_number("cmaes.seed", c["seed"], lo=0, integer=True)
+    checks.seed("cmaes.seed", c["seed"])
     check_number("cmaes.max_generations", c["max_generations"], lo=1, integer=True)
     if "paper" in raw:
         check_keys("[paper]", raw["paper"], PAPER_KEYS)
     cfg.continuation()                     # [surrogate] / [continuation] (ftibvs_jax.continuation)
     obj = dict(raw["objective"])
-    normalise = obj.pop("normalise", True)
+    normalise = checks.boolean("objective.normalise", obj.pop("normalise", True))
+    check_keys("[objective]", obj, WEIGHT_KEYS)
+    for k, v in obj.items():
+        checks.number(f"objective.{k}", v, lo=0.0, hi=1e9, note=" (a weight of a normalised term)")
     make_weights(obj, normalise)
     for k in ("train", "heldout"):
         if k in raw and "scenarios" in raw[k]:
             check_keys(f"[{k}] (a fixed list)", raw[k], SET_KEYS_FIXED)
+            for key in ("n", "seed"):
+                if key in raw[k]:
+                    checks.integer(f"{k}.{key}", raw[k][key], lo=0 if key == "seed" else 1,
+                                   hi=checks.SEED_MAX if key == "seed" else 2 ** 32)
+    _check_sets(raw)
     # the parameterisation against the base gains (names, bounds vs the initial value)
     sc, _ = _base_scenario(cfg)
     pr = raw["params"]
     make_spec(pr.get("tune"), sc.gains, pr.get("transform", "log"), pr.get("bounds"))
     return cfg
+
+
+def _check_params(pr: dict):
+    """[params]: tune (a list of gain names), transform, bounds {name: [low, high]} in gain units."""
+    tune = pr.get("tune")
+    if not isinstance(tune, list) or not tune:
+        raise ValueError(f"params.tune must be a non-empty list of gain names (K1, K1[0], kappa_m, ...), "
+                         f"got {checks.short(tune)}")
+    for i, name in enumerate(tune):
+        mt = _NAME_RE.match(checks.text(f"params.tune[{i}]", name))
+        if not mt or mt.group(1) not in GAIN_SIZES:
+            raise ValueError(f"params.tune[{i}] = {name!r} is not a tunable gain; allowed: {sorted(GAIN_SIZES)} "
+                             f"(K1[0], K1[1], K2[0], K2[1] for one diagonal entry)")
+    checks.choice("params.transform", pr.get("transform", "log"), TRANSFORMS)
+    for name, b in checks.table("params.bounds", pr.get("bounds", {})).items():
+        checks.numbers(f"params.bounds.{name}", b, n=2, lo=0.0, unit="gain units: [low, high]")
+
+
+def _check_sets(raw: dict):
+    """[train] and [heldout] drawn from a sweep spec (train.base): every key checked now by
+    ``sweeps.load_spec``, as ``problem.build_set`` will read them (nothing is sampled)."""
+    from sweeps.spec import load_spec     # the sweeps' spec language, shared (docs/design.md §2)
+    t = raw["train"]
+
+    def check(k, d):
+        if "scenarios" in d:
+            return
+        if "base" not in d:
+            raise ValueError(f"[{k}] needs 'base' (a sweep-spec table) or 'scenarios' (a fixed list)")
+        d = dict(d)
+        d.setdefault("name", "tune")
+        d["sim"] = {key: v for key, v in d.get("sim", {}).items() if key != "record_every"}
+        try:
+            load_spec(d)
+        except ValueError as exc:
+            raise ValueError(f"[{k}] (a sweep spec): {exc}") from None
+    check("train", t)
+    if "heldout" in raw or "scenarios" not in t:
+        h = raw.get("heldout", {})
+        if "scenarios" not in h:
+            merged = {k: v for k, v in t.items() if k not in ("n", "seed", "scenarios")}
+            merged.update(h)
+            merged.setdefault("seed", int(t.get("seed", 0)) + 1000)    # as problem.build_problem
+            check("heldout", merged)
 
 
 def _check_gradient(cfg: TuneConfig):

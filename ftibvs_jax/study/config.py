@@ -4,17 +4,49 @@ against the file, unknown keys refused with the allowed ones named. The one TOML
 from __future__ import annotations
 
 import copy
+import re
 import tomllib
 from pathlib import Path
+
+from ftibvs_jax.checks import depth
 
 # the scenarios shipped in ftibvs_jax/scenarios/ (``ftibvs_jax.NAMES``, ``fj.load(name)``)
 SCENARIO_NAMES = ("case1", "case2", "experiment")
 
 
+def _toml_error(text: str, exc) -> str:
+    """tomllib's message, with the key named for a duplicated key or table (tomllib says
+    only "Cannot overwrite a value (at line 12, column 5)")."""
+    msg = str(exc)
+    m = re.search(r"at line (\d+)", msg)
+    if not m or not re.match(r"Cannot (overwrite|declare|mutate)", msg):
+        return f"not valid TOML: {msg}"
+    lines = text.splitlines()
+    n = int(m.group(1))
+    line = lines[n - 1].strip() if 0 < n <= len(lines) else ""
+    table = next((ln.strip() for ln in reversed(lines[:n - 1]) if ln.lstrip().startswith("[")), "")
+    if line.startswith("["):
+        return (f"not valid TOML: the table {line.split('#')[0].strip()} is declared twice or clashes with "
+                f"a key of the same name (line {n}); give each table once")
+    key = line.split("=", 1)[0].strip()
+    where = f" in {table.split('#')[0].strip()}" if table else " at the top level"
+    return (f"not valid TOML: the key {key!r}{where} is set twice or clashes with a table of that name "
+            f"(line {n}); a key may be set once per table")
+
+
+def _deep_line(text: str) -> str:
+    """The key of the first line with deeply nested brackets (for tomllib's RecursionError)."""
+    for n, line in enumerate(text.splitlines(), 1):
+        if re.search(r"[\[{]\s*[\[{]\s*[\[{]\s*[\[{]\s*[\[{]\s*[\[{]", line.split("#")[0]):
+            return f"{line.split('=', 1)[0].strip()!r} (line {n})"
+    return "a value"
+
+
 def read_toml(path: str | Path) -> dict:
     """Parse a TOML file; a missing file, a folder, unreadable or non-UTF-8 bytes and a
     syntax error are each a ValueError naming the file (shared by the scenario, sweep,
-    tuning and falsification loaders)."""
+    tuning and falsification loaders). A UTF-8 byte-order mark is dropped; a duplicated
+    key is named; lists or tables nested deeper than ``checks.MAX_DEPTH`` are refused."""
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{path}: is a folder, not a TOML file (give the path of a .toml file)")
@@ -27,10 +59,18 @@ def read_toml(path: str | Path) -> dict:
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start}); "
                          f"TOML files must be UTF-8: re-save it as UTF-8") from None
+    text = text.removeprefix("\ufeff")      # a BOM written by some Windows editors
     try:
-        return tomllib.loads(text)
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        raise ValueError(f"{path}: {_toml_error(text, exc)}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: {_deep_line(text)}: arrays or inline tables nested too deep to read; "
+                         f"no config field takes more than a few levels") from None
+    try:
+        return depth("", doc)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {str(exc).lstrip('.')}") from None
 
 
 def check_keys(where: str, got, allowed) -> None:
@@ -47,7 +87,7 @@ def read_config(source, what: str, shipped_dir: Path | None = None) -> tuple[dic
     ``what`` names the kind of file in the error, e.g. "sweep spec".
     """
     if isinstance(source, dict):
-        return copy.deepcopy(source), None
+        return copy.deepcopy(depth("", source)), None
     p = Path(source)
     if not p.exists():
         shipped = None if shipped_dir is None else Path(shipped_dir) / f"{source}.toml"

@@ -58,6 +58,7 @@ def plot_comparison(traces, path, title="", causes=None):
     """
     import numpy as np
 
+    from ftibvs_jax import plotting
     from ftibvs_jax.plotting import pyplot, save_figure
 
     from .search import cause_name
@@ -112,7 +113,7 @@ def plot_comparison(traces, path, title="", causes=None):
     for a in ax:
         a.grid(alpha=0.3)
     if title:
-        fig.suptitle(title, fontsize=10)
+        fig.suptitle(plotting.plain(title), fontsize=10)   # a config name may hold a $
     return save_figure(fig, path, dpi=110)
 
 
@@ -301,26 +302,25 @@ def config_dict(source, overrides: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from ftibvs_jax.checks import SEED_MAX, int_flag  # integer flags: range-checked by argparse (exit 2)
     from ftibvs_jax.study import add_version, run_main
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-falsify", description=__doc__.split("\n")[0])
     add_version(ap)
     ap.add_argument("config", help="falsification config (TOML), e.g. falsify/configs/case2.toml")
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--starts", "--n", dest="starts", type=int_flag(1, 2 ** 32, "starts"), help="override search.starts (the number of starts)")
-    ap.add_argument("--steps", type=int_flag(0, 10 ** 9, "gradient steps"), help="override search.steps")
-    ap.add_argument("--seed", type=int_flag(0, SEED_MAX), help="override seed")
+    ap.add_argument("--starts", "--n", dest="starts", type=int, help="override search.starts (the number of starts)")
+    ap.add_argument("--steps", type=int, help="override search.steps")
+    ap.add_argument("--seed", type=int, help="override seed")
     ap.add_argument("--duration", type=float, help="override sim.duration (s)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the random-sampling baseline")
     ap.add_argument("--no-figures", action="store_true", help="save failures without figures")
     ap.add_argument("--estimate", action="store_true",
                     help="estimate the failure probability over the box (CE importance sampling) instead")
-    ap.add_argument("--n-final", type=int_flag(1, 2 ** 32, "samples"), default=2048, help="--estimate: samples of the final IS stage")
-    ap.add_argument("--n-level", type=int_flag(1, 2 ** 32, "samples"), default=1024, help="--estimate: samples per CE level")
-    ap.add_argument("--levels", type=int_flag(1, 1000, "CE levels"), default=6, help="--estimate: at most this many CE levels")
+    ap.add_argument("--n-final", type=int, default=2048, help="--estimate: samples of the final IS stage")
+    ap.add_argument("--n-level", type=int, default=1024, help="--estimate: samples per CE level")
+    ap.add_argument("--levels", type=int, default=6, help="--estimate: at most this many CE levels")
     ap.add_argument("--rho", type=float, default=0.1, help="--estimate: CE elite fraction")
-    ap.add_argument("--mc", type=int_flag(0, 2 ** 32, "samples"), default=0, help="--estimate: also N plain Monte-Carlo samples")
+    ap.add_argument("--mc", type=int, default=0, help="--estimate: also N plain Monte-Carlo samples")
     ap.add_argument("--gain", action="append", metavar="NAME=VALUE", help="--estimate: set a gain (repeatable)")
     add_figure_args(ap)
     args = ap.parse_args(argv)

@@ -6,18 +6,16 @@ and every study config. A bad value is a ValueError naming the key and the allow
 - ``number``: a number returned as given, with open or closed bounds and a note (the study
   configs and the design command);
 - ``seed``: an integer seed in [0, 2**32 - 1] (what jax.random.key, NumPy and pycma accept);
-- ``table``, ``choice``, ``numbers``, ``array``: a TOML table (with its allowed keys), one
-  string of a list, a list of finite numbers, a number or regular nested list of numbers;
+- ``table``, ``choice``, ``text``, ``numbers``, ``array``: a TOML table (with its allowed keys), one
+  string of a list, a string, a list of finite numbers, a number or regular nested list of numbers;
 - ``depth``: refuses nesting deeper than ``MAX_DEPTH`` (iteratively, before anything
-  recurses into the value);
-- ``int_flag``: an argparse ``type`` for an integer CLI flag with a range.
+  recurses into the value).
 
 Booleans and strings are never numbers (TOML ``true`` or ``"1.5"``). Imports nothing of the
 project (docs/design.md §2: the floor under the model and the toolbox).
 """
 from __future__ import annotations
 
-import argparse
 import math
 
 import numpy as np
@@ -151,7 +149,7 @@ def table(where: str, v, allowed=None) -> dict:
 def choice(where: str, v, allowed) -> str:
     """``v`` if it is one of the strings ``allowed``; else a ValueError listing them."""
     if not isinstance(v, str) or v not in allowed:
-        raise ValueError(f"{where} must be one of {', '.join(map(repr, allowed))}, got {_kind(v)}")
+        raise ValueError(f"{where} must be one of {list(allowed)}, got {_kind(v)}")
     return v
 
 
@@ -199,21 +197,3 @@ def array(where: str, v, dtype=np.float64, unit: str = "") -> np.ndarray:
     except (TypeError, ValueError):
         raise ValueError(f"{where} must be a regular (non-ragged) list of numbers{u}, got {short(v)}") from None
 
-
-def int_flag(lo: int, hi: int | None = None, what: str = ""):
-    """An argparse ``type``: the flag's text as an int in [lo, hi] ("0", "-1", "2.5" and
-    "two" for ``--devices`` give argparse's clean exit 2, "argument --devices: must be an
-    integer >= 1 ...", naming the flag and the range)."""
-    rng = f">= {lo}" + (f" and <= {hi}" if hi is not None else "")
-    w = f" ({what})" if what else ""
-
-    def parse(s: str) -> int:
-        try:
-            x = int(s)
-        except ValueError:
-            x = None
-        if x is None or x < lo or (hi is not None and x > hi):
-            raise argparse.ArgumentTypeError(f"must be an integer {rng}{w}, got {s!r}")
-        return x
-    parse.__name__ = "integer"
-    return parse

@@ -131,10 +131,10 @@ def figures(results, out_dir) -> list[str]:
                 ax.plot(*rec["follower"][-1, :2], "x", color=col, ms=9, label="x: first event")
             plotting.errors(rec, axes=axes_e, label=nm, color=col, bounds=(i == 0), legend="outside",
                             ls=ls)  # the boundaries of the first run only (the FTIBVSC, or the initial gains)
-        ax.set_title(f"{case}: trajectories (x = first event)", fontsize=10)
+        ax.set_title(f"{plotting.plain(case)}: trajectories (x = first event)", fontsize=10)
         plotting.legend_outside(ax, fontsize=7)
         plotting.legend_outside(axes_e[0], fontsize=7)
-        axes_e[0].set_title(f"{case}: errors (dashed black: the first run's boundaries)", fontsize=10)
+        axes_e[0].set_title(f"{plotting.plain(case)}: errors (dashed black: the first run's boundaries)", fontsize=10)
         for fig, stem in ((ax.figure, "trajectories"), (fig_e, "errors")):
             paths.append(plotting.save_figure(fig, out / f"{case}_{stem}.png"))
     return paths

@@ -24,6 +24,13 @@ DPI_RANGE = (20, 2400)             # dots per inch accepted by --dpi
 _OPTIONS = {"format": "png", "dpi": None}   # process-wide: set by use_figure_args / figure_options
 
 
+def plain(text) -> str:
+    """User text (a scenario, sweep or config name, a gain-set label) as plain text in a
+    title or label: every ``$`` escaped, so that matplotlib does not read "$x" as mathtext
+    (an unbalanced ``$`` made every figure fail with a mathtext parse error)."""
+    return str(text).replace("$", r"\$")
+
+
 def pyplot():
     """matplotlib.pyplot on the Agg backend (imported on first use, never at package import)."""
     import matplotlib
@@ -191,7 +198,7 @@ def phase_plane(rec: dict, sc, marks=(), ax=None, label="FTIBVSC", color="tab:bl
     L, F, t = _np(rec["leader"]), _np(rec["follower"]), _np(rec["t"])
     if show_leader:
         ax.plot(L[:, 0], L[:, 1], "r-", lw=1.5, label="leader $R_l$")
-    ax.plot(F[:, 0], F[:, 1], ls=ls, color=color, lw=1.5, label=f"follower $R_f$ ({label})")
+    ax.plot(F[:, 0], F[:, 1], ls=ls, color=color, lw=1.5, label=f"follower $R_f$ ({plain(label)})")
     draw_obstacles(ax, sc)
     rl, rf = float(sc.robots.r_l), float(sc.robots.r_f)
     safe = None if SAFE_LABEL in _labels(ax) else SAFE_LABEL
@@ -234,7 +241,7 @@ def errors(rec: dict, axes=None, label="FTIBVSC", color="tab:blue", bounds=True,
     t, e, b = _np(rec["t"]), _np(rec["error"]), _np(rec["beta"])
     shared = legend == "outside"
     for i, (ax, s) in enumerate(zip(axes, "mn")):
-        ax.plot(t, e[:, i], ls=ls, color=color, lw=1.3, label=label if shared else f"$e_{s}$ ({label})")
+        ax.plot(t, e[:, i], ls=ls, color=color, lw=1.3, label=plain(label) if shared else f"$e_{s}$ ({plain(label)})")
         if bounds:
             ax.plot(t, b[:, 2 * i], "k--", lw=0.9,
                     label=r"boundaries $\beta_{sL}$, $\beta_{sH}$ ($s$ = m, n)" if shared else rf"$\beta_{{{s}L}}$, $\beta_{{{s}H}}$")
@@ -299,6 +306,6 @@ def save_all(rec: dict, sc, out_dir, prefix: str = "", marks=(), title: str = ""
         ax = draw()
         fig = (ax[0] if isinstance(ax, (list, np.ndarray)) else ax).figure
         if title:
-            fig.suptitle(f"{title}: {name.replace('_', ' ')}", fontsize=10)
+            fig.suptitle(f"{plain(title)}: {name.replace('_', ' ')}", fontsize=10)
         paths.append(save_figure(fig, out / f"{prefix}{name}.png"))
     return paths

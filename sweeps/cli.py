@@ -17,25 +17,24 @@ import sys
 
 
 def main(argv=None) -> int:
-    from ftibvs_jax.checks import SEED_MAX, int_flag  # integer flags: range-checked by argparse (exit 2)
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     from ftibvs_jax.study import add_version, run_main
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
     add_version(ap)
     ap.add_argument("spec", help="spec TOML path or shipped spec name")
     ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
-    ap.add_argument("--n", type=int_flag(1, 2 ** 32, "scenarios"), default=None, help="override the spec's n (a larger n grows a finished sweep)")
-    ap.add_argument("--seed", type=int_flag(0, SEED_MAX), default=None, help="override the spec's seed (another sweep)")
+    ap.add_argument("--n", type=int, default=None, help="override the spec's n (a larger n grows a finished sweep)")
+    ap.add_argument("--seed", type=int, default=None, help="override the spec's seed (another sweep)")
     ap.add_argument("--duration", type=float, default=None, help="override [sim] duration (s; another sweep)")
-    ap.add_argument("--chunk-size", type=int_flag(1, 2 ** 32, "scenarios per chunk"), default=None, help="scenarios per chunk (default: the spec's)")
-    ap.add_argument("--devices", type=int_flag(1, 4096, "CPU host devices"), default=None, help="CPU host devices (one per core)")
+    ap.add_argument("--chunk-size", type=int, default=None, help="scenarios per chunk (default: the spec's)")
+    ap.add_argument("--devices", type=int, default=None, help="CPU host devices (one per core)")
     ap.add_argument("--no-plots", action="store_true", help="skip the figures")
     add_figure_args(ap)
     ap.add_argument("--no-progress", action="store_true", help="no progress line")
     ap.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
-    ap.add_argument("--num-processes", type=int_flag(1, 1 << 20), default=None)
-    ap.add_argument("--process-id", type=int_flag(0, 1 << 20), default=None)
-    ap.add_argument("--export-failures", dest="export_failures", type=int_flag(0, 2 ** 32, "failures"), default=0, metavar="K",
+    ap.add_argument("--num-processes", type=int, default=None)
+    ap.add_argument("--process-id", type=int, default=None)
+    ap.add_argument("--export-failures", dest="export_failures", type=int, default=0, metavar="K",
                     help="after the run, write the first K failed scenarios to OUT/failures/*.toml "
                          "(replay or animate them with ftibvs simulate / ftibvs animate)")
     ap.add_argument("--controllers", default=None,
@@ -43,6 +42,18 @@ def main(argv=None) -> int:
                          "default: the spec's `controllers` list, if any")
     a = ap.parse_args(argv)
     use_figure_args(a)
+    from ftibvs_jax import checks
+
+    def flags():   # the flags no loader reads: one line and exit 2, before JAX starts
+        for flag, v, lo, hi, what in (("--devices", a.devices, 1, 4096, "CPU host devices"),
+                                      ("--export-failures", a.export_failures, 0, 2 ** 32, "failures"),
+                                      ("--num-processes", a.num_processes, 1, 2 ** 20, "processes"),
+                                      ("--process-id", a.process_id, 0, 2 ** 20, "process index")):
+            if v is not None:
+                checks.integer(flag, v, lo=lo, hi=hi, what=what)
+    rc = run_main("ftibvs-sweep", flags, argv)
+    if rc:
+        return rc
     import jax
     if a.devices:
         jax.config.update("jax_num_cpu_devices", int(a.devices))

@@ -36,7 +36,7 @@ def unit_of(column: str) -> str:
 def hist_label(column: str) -> str:
     """'what (unit)' of a histogram column, e.g. 'min leader clearance (m)'."""
     u = unit_of(column)
-    return HIST_TITLES.get(column, column) + (f" ({u})" if u else "")
+    return plotting.plain(HIST_TITLES.get(column, column)) + (f" ({u})" if u else "")
 
 
 def swept_columns(table: dict) -> list[str]:
@@ -62,7 +62,7 @@ def _bins(v: np.ndarray, k: int = 12):
 
 def _param_label(c: str) -> str:
     u = unit_of(c)
-    return c + (f" ({u})" if u else "")
+    return plotting.plain(c) + (f" ({u})" if u else "")
 
 
 def histograms(table: dict, fail: np.ndarray):
@@ -114,7 +114,7 @@ def failure_rate(x, idx, fail, column: str):
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 0.9), borderaxespad=0.0)
-    ax.set_title(f"failure rate against {column} ({int(n.sum())} scenarios, {x.size} bins)", fontsize=8, pad=18)
+    ax.set_title(f"failure rate against {plotting.plain(column)} ({int(n.sum())} scenarios, {x.size} bins)", fontsize=8, pad=18)
     return fig
 
 

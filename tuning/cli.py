@@ -205,7 +205,6 @@ def _bases_text(config) -> str:
 
 
 def main(argv=None) -> int:
-    from ftibvs_jax.checks import SEED_MAX, int_flag  # integer flags: range-checked by argparse (exit 2)
     from ftibvs_jax.study import add_version, run_main
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
@@ -214,11 +213,11 @@ def main(argv=None) -> int:
     ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety, obstacles_soft, "
                     "obstacles_segment, obstacles_surrogate)")
     ap.add_argument("--out", required=True, help="output folder (resumes a killed run of the same config)")
-    ap.add_argument("--iters", type=int_flag(1, 10 ** 9, "optimizer steps"), default=None, help="override optimizer.iters")
+    ap.add_argument("--iters", type=int, default=None, help="override optimizer.iters")
     ap.add_argument("--duration", type=float, default=None, help="override the training (and held-out) horizon "
                     "train.sim.duration (s)")
-    ap.add_argument("--n", type=int_flag(1, 2 ** 32, "scenarios"), default=None, help="override train.n, the number of training scenarios")
-    ap.add_argument("--seed", type=int_flag(0, SEED_MAX), default=None, help="override train.seed (a sampled held-out set gets "
+    ap.add_argument("--n", type=int, default=None, help="override train.n, the number of training scenarios")
+    ap.add_argument("--seed", type=int, default=None, help="override train.seed (a sampled held-out set gets "
                     "seed + 1000)")
     ap.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
     ap.add_argument("--no-figures", action="store_true")

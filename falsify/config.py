@@ -144,7 +144,7 @@ def make_layout(base, bounds: dict) -> Layout:
     covered = {}
     off = 0
     for path, b in bounds.items():
-        lp = parse_path(path, base)
+        lp = parse_path(path, base, "bounds")
         if f"{lp.table}.{lp.leaf}" not in SEARCH_LEAVES:
             raise ValueError(f"bounds.{path}: leaf {lp.table}.{lp.leaf} cannot be searched; "
                              f"allowed leaves: {list(SEARCH_LEAVES)}")
@@ -202,7 +202,10 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
         if d.get(k) is not None:
             checks.table(k, d[k])
     seed = checks.seed("seed", d.get("seed", 0))
-    base, cfg, meta = fj.load(resolve_path(d["base"], path))
+    try:
+        base, cfg, meta = fj.load(resolve_path(d["base"], path))
+    except ValueError as exc:
+        raise ValueError(f"base = {checks.short(d['base'])}: {exc}") from None
     base = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), base)
     sim = d.get("sim", {}) or {}
     check_keys("[sim]", sim, set(fj.SimConfig.__dataclass_fields__) - {"record_every", "checkpoint", "smooth_sig", "progress"})

@@ -165,31 +165,32 @@ class LeafPath:
         return set(np.ndindex(*self.leaf_shape)) if self.leaf_shape else {()}
 
 
-def parse_path(path: str, base: fj.Scenario) -> LeafPath:
-    """Parse "table.leaf" or "table.leaf[i]" against ``base``; ValueError names the allowed values."""
+def parse_path(path: str, base: fj.Scenario, where: str = "vary") -> LeafPath:
+    """Parse "table.leaf" or "table.leaf[i]" against ``base``; ValueError names the allowed
+    values and the key as ``<where> key`` (the [vary] table of a spec, falsify's [bounds])."""
     if not isinstance(path, str):
-        raise ValueError(f"vary key {path!r} must be a string 'table.leaf'")
+        raise ValueError(f"{where} key {path!r} must be a string 'table.leaf'")
     m = _PATH_RE.match(path.strip())
     if not m:
-        raise ValueError(f"vary key {path!r}: expected 'table.leaf' or 'table.leaf[i]'; "
+        raise ValueError(f"{where} key {path!r}: expected 'table.leaf' or 'table.leaf[i]'; "
                          f"tables: {sorted(SHAPES)}")
     table, leaf, idx = m.group(1), m.group(2), m.group(3)
     if table not in SHAPES:
-        raise ValueError(f"vary key {path!r}: unknown table {table!r}; allowed: {sorted(SHAPES)}")
+        raise ValueError(f"{where} key {path!r}: unknown table {table!r}; allowed: {sorted(SHAPES)}")
     if leaf not in SHAPES[table]:
-        raise ValueError(f"vary key {path!r}: unknown leaf {leaf!r} of [{table}]; "
+        raise ValueError(f"{where} key {path!r}: unknown leaf {leaf!r} of [{table}]; "
                          f"allowed: {sorted(SHAPES[table])}")
     shape = tuple(np.shape(getattr(getattr(base, table), leaf)))
     if 0 in shape:
         what = "obstacles" if table == "obstacles" else f"elements in {table}.{leaf}"
-        raise ValueError(f"vary key {path!r}: the base scenario has no {what} ({table}.{leaf} has shape "
+        raise ValueError(f"{where} key {path!r}: the base scenario has no {what} ({table}.{leaf} has shape "
                          f"{shape}), so the path names nothing; give the base scenario "
                          + ("obstacles or use an [obstacle_field]" if table == "obstacles" else "such elements"))
     index = None
     if idx is not None:
         index = tuple(int(s) for s in idx.split(",") if s.strip())
         if len(index) != len(shape) or any(not 0 <= i < s for i, s in zip(index, shape)):
-            raise ValueError(f"vary key {path!r}: index {list(index)} out of range for "
+            raise ValueError(f"{where} key {path!r}: index {list(index)} out of range for "
                              f"{table}.{leaf} of shape {shape}")
     return LeafPath(path.strip(), table, leaf, index, shape)
 

@@ -18,6 +18,7 @@ import numpy as np
 
 import ftibvs_jax as fj
 from ftibvs_jax import checks
+from ftibvs_jax.config import CONTROL_PERIOD_RANGE
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
@@ -121,7 +122,10 @@ class SweepSpec:
 
     def load_base(self):
         """(base Scenario, SimConfig with the [sim] overrides and record_every = 0, meta)."""
-        sc, cfg, meta = fj.load(self.base_path())
+        try:
+            sc, cfg, meta = fj.load(self.base_path())
+        except ValueError as exc:
+            raise ValueError(f"base = {checks.short(self.base)}: {exc}") from None
         sim = dict(self.sim)
         sim["record_every"] = 0
         try:
@@ -264,8 +268,10 @@ def _parse_spec(d: dict, source) -> SweepSpec:
                 raise ValueError(f"control.{k} is static (one compile per value): use a list of values, "
                                  f"{{dist = 'grid'|'choice', values = [...]}}, got dist = {dd['dist']!r}")
             vals = dd["values"]
-            if k == "period" and not np.all(vals > 0):
-                raise ValueError(f"control.period values must be > 0 (s), got {vals.tolist()}")
+            lo, hi = CONTROL_PERIOD_RANGE
+            if k == "period" and not np.all((vals >= lo) & (vals <= hi)):
+                raise ValueError(f"control.period values must lie in [{lo:g}, {hi:g}] s (sim.control_period), "
+                                 f"got {vals.tolist()}")
             if k == "delay" and not (np.all(vals >= 0) and np.all(vals == np.round(vals))):
                 raise ValueError(f"control.delay values must be whole numbers >= 0 (periods), got {vals.tolist()}")
         control_configs(spec, cfg)            # every group's SimConfig: ValueError for a bad one
@@ -284,7 +290,7 @@ def _check_field(f: dict, cfg):
     check_keys("[obstacle_field]", f, FIELD_KEYS)
     if "count" not in f:
         raise ValueError("[obstacle_field] needs count (the number of obstacles, an integer >= 1)")
-    checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles")
+    checks.integer("obstacle_field.count", f["count"], lo=1, hi=10_000, what="obstacles")
     as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice")
     checks.choice("obstacle_field.placement", f.get("placement", "path"), ("path", "box"))
     checks.choice("obstacle_field.mode", f.get("mode", "replace"), ("replace", "add"))

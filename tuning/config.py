@@ -248,9 +248,15 @@ def _base_scenario(cfg: TuneConfig):
     if "scenarios" in t:
         if not t["scenarios"]:
             raise ValueError("train.scenarios must be a non-empty list of scenario names or paths")
-        sc, scfg, _ = fj.load(t["scenarios"][0])
-        return sc, scfg
+        return _load_scenario("train.scenarios[0]", t["scenarios"][0])
     if "base" not in t:
         raise ValueError("[train] needs 'base' (a sweep-spec table) or 'scenarios' (a fixed list)")
-    sc, scfg, _ = fj.load(t["base"])
+    return _load_scenario("train.base", t["base"])
+
+
+def _load_scenario(key, value):
+    try:
+        sc, scfg, _ = fj.load(value)
+    except ValueError as exc:
+        raise ValueError(f"{key} = {checks.short(value)}: {exc}") from None
     return sc, scfg

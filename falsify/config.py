@@ -250,7 +250,7 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
         separation=None if sep is None else _number("assumptions.separation", sep, 0.0, unit="m"),
         path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True, unit="s"),
         baseline=bl["enabled"], ratio=_number("baseline.ratio", bl["ratio"], 0.0),
-        figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, integer=True),
+        figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, 10_000, integer=True),
         continuation=cont)
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "

@@ -58,13 +58,23 @@ def real(name: str, v, lo=None, hi=None, lo_open=False, unit: str = "") -> float
     return x
 
 
+def _int(x: int) -> str:
+    """2**32 as "2^32", 2**32 - 1 as "2^32 - 1", others as they are."""
+    k = int(x).bit_length()
+    return f"2^{k - 1}" if x >= 2 ** 16 and x == 2 ** (k - 1) else f"2^{k} - 1" if x >= 2 ** 16 and x == 2 ** k - 1 \
+        else str(x)
+
+
 def integer(name: str, v, lo=None, hi=None, what: str = "") -> int:
     """``v`` as an int (bool, float and str refused), or a ValueError naming ``name``."""
     w = f" ({what})" if what else ""
     ok = (not is_bool(v) and hasattr(v, "__index__") and getattr(v, "ndim", 0) == 0)
     x = v.__index__() if ok else None
     if not ok or (lo is not None and x < lo) or (hi is not None and x > hi):
-        rng = (f" >= {lo}" if lo is not None else "") + (f" and <= {hi}" if hi is not None else "")
+        if lo is not None and hi is not None:
+            rng = f" in [{_int(lo)}, {_int(hi)}]"
+        else:
+            rng = (f" >= {lo}" if lo is not None else "") + (f" <= {_int(hi)}" if hi is not None else "")
         raise ValueError(f"{name} must be an integer{rng}{w}, got {short(v)}")
     return x
 

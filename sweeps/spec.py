@@ -72,7 +72,7 @@ FIELD_KEYS = {
 }
 def check_count(where: str, v, lo: int = 1, hi: int = 2 ** 32) -> int:
     """``v`` if it is an integer in [lo, hi] (``n``, ``chunk_size``, ...; booleans and floats
-    are not integers); else ValueError naming ``where`` and the range."""
+    are not integers); else ValueError naming ``where`` and the range (``checks.integer``)."""
     return checks.integer(where, v, lo=lo, hi=hi)
 
 

@@ -128,14 +128,14 @@ def test_scalar_or_string_bounds(kind, path, value, words):
     ("spec", ("vary", "leader.v", "weights"), [True, False], ["vary.leader.v.weights[0]"]),
     ("spec", ("vary", "leader.v", "weights"), [math.inf, 1.0], ["vary.leader.v.weights[0]", "finite"]),
     ("spec", ("obstacle_field", "separation"), -math.inf, ["obstacle_field.separation", "(m)"]),
-    ("spec", ("seed",), 2 ** 32, ["seed", "4294967295"]),
+    ("spec", ("seed",), 2 ** 32, ["seed", "[0, 2^32 - 1]"]),
     ("tune", ("params", "bounds", "K1"), ["0.05", "100"], ["params.bounds.K1[0]"]),
     ("tune", ("objective", "normalise"), "yes", ["objective.normalise", "true or false"]),
-    ("tune", ("cmaes", "seed"), 2 ** 70, ["cmaes.seed", "4294967295"]),
+    ("tune", ("cmaes", "seed"), 2 ** 70, ["cmaes.seed", "[0, 2^32 - 1]"]),
     ("tune", ("train", "seed"), "3", ["train", "seed"]),
     ("tune", ("train", "vary", "robots.h", "high"), True, ["vary.robots.h.high"]),
     ("falsify", ("bounds", "robots.h", "low"), "0.25", ["bounds.robots.h.low", "numeric"]),
-    ("falsify", ("seed",), 2 ** 70, ["seed", "4294967295"]),
+    ("falsify", ("seed",), 2 ** 70, ["seed", "[0, 2^32 - 1]"]),
 ])
 def test_no_silent_coercion(kind, path, value, words):
     refused(kind, path, value, *words)
@@ -157,7 +157,7 @@ def test_sweep_integer_flags(tmp_path, capsys, flag, value):
                "--duration", "-1", flag, value])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1, err
-    assert f"{flag} must be an integer >= " in err and f"got {value}" in err, err
+    assert f"{flag} must be an integer in [" in err and f"got {value}" in err, err
     assert not (tmp_path / "o").exists()
 
 

@@ -161,6 +161,13 @@ def _check(raw: dict, source) -> TuneConfig:
     check_number("cmaes.max_generations", c["max_generations"], lo=1, integer=True)
     if "paper" in raw:
         check_keys("[paper]", raw["paper"], PAPER_KEYS)
+        sim = raw["paper"].get("sim", {})
+        for i, nm in enumerate(raw["paper"].get("scenarios", [])):    # as evaluate._paper_sets reads them
+            _, scfg = _load_scenario(f"paper.scenarios[{i}]", nm)
+            try:
+                scfg.replace(**sim).replace(record_every=0, checkpoint=False)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"[paper.sim] (with paper.scenarios[{i}] = {nm!r}): {exc}") from None
     cfg.continuation()                     # [surrogate] / [continuation] (ftibvs_jax.continuation)
     obj = dict(raw["objective"])
     normalise = checks.boolean("objective.normalise", obj.pop("normalise", True))

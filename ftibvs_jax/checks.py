@@ -159,7 +159,9 @@ def table(where: str, v, allowed=None) -> dict:
 def choice(where: str, v, allowed) -> str:
     """``v`` if it is one of the strings ``allowed``; else a ValueError listing them."""
     if not isinstance(v, str) or v not in allowed:
-        raise ValueError(f"{where} must be one of {list(allowed)}, got {_kind(v)}")
+        a = list(allowed)
+        one = f"{a[0]!r} or {a[1]!r}" if len(a) == 2 else f"one of {a}"
+        raise ValueError(f"{where} must be {one}, got {_kind(v)}")
     return v
 
 

@@ -36,7 +36,7 @@ def unit_of(column: str) -> str:
 def hist_label(column: str) -> str:
     """'what (unit)' of a histogram column, e.g. 'min leader clearance (m)'."""
     u = unit_of(column)
-    return plotting.plain(HIST_TITLES.get(column, column)) + (f" ({u})" if u else "")
+    return HIST_TITLES.get(column, plotting.plain(column)) + (f" ({u})" if u else "")
 
 
 def swept_columns(table: dict) -> list[str]:

@@ -228,7 +228,10 @@ def _parse_spec(d: dict, source) -> SweepSpec:
         raise ValueError(f"controllers must be a list of controller names ({', '.join(names)}), "
                          f"got {checks.short(kw['controllers'])}")
     for i, c in enumerate(kw.get("controllers", [])):
-        checks.choice(f"controllers[{i}]", c, names)
+        try:
+            baselines.get(checks.text(f"controllers[{i}]", c))
+        except ValueError as exc:
+            raise ValueError(f"controllers[{i}]: {exc}") from None
     spec = SweepSpec(source=source, **kw)
     # eager checks of everything against the base scenario
     sc, cfg, _ = spec.load_base()

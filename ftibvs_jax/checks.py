@@ -46,6 +46,8 @@ def real(name: str, v, lo=None, hi=None, lo_open=False, unit: str = "") -> float
             x = float(v)
         except (TypeError, ValueError, OverflowError):
             pass
+        if isinstance(v, (int, np.integer)) and math.isfinite(x) and int(x) != v:
+            x = math.nan          # an integer beyond 2^53 would silently become another number
     if lo is not None and hi is not None:
         rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
     elif lo is not None:

@@ -293,7 +293,7 @@ def _check_field(f: dict, cfg):
     check_keys("[obstacle_field]", f, FIELD_KEYS)
     if "count" not in f:
         raise ValueError("[obstacle_field] needs count (the number of obstacles, an integer >= 1)")
-    checks.integer("obstacle_field.count", f["count"], lo=1, hi=10_000, what="obstacles")
+    checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles")
     as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice")
     checks.choice("obstacle_field.placement", f.get("placement", "path"), ("path", "box"))
     checks.choice("obstacle_field.mode", f.get("mode", "replace"), ("replace", "add"))

@@ -199,7 +199,7 @@ def _check_params(pr: dict):
     for i, name in enumerate(tune):
         mt = _NAME_RE.match(checks.text(f"params.tune[{i}]", name))
         if not mt or mt.group(1) not in GAIN_SIZES:
-            raise ValueError(f"params.tune[{i}] = {name!r} is not a tunable gain; allowed: {sorted(GAIN_SIZES)} "
+            raise ValueError(f"params.tune[{i}]: unknown tunable parameter {name!r}; allowed: {sorted(GAIN_SIZES)} "
                              f"(K1[0], K1[1], K2[0], K2[1] for one diagonal entry)")
     checks.choice("params.transform", pr.get("transform", "log"), TRANSFORMS)
     for name, b in checks.table("params.bounds", pr.get("bounds", {})).items():

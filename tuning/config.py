@@ -178,6 +178,9 @@ def _check(raw: dict, source) -> TuneConfig:
     for k in ("train", "heldout"):
         if k in raw and "scenarios" in raw[k]:
             check_keys(f"[{k}] (a fixed list)", raw[k], SET_KEYS_FIXED)
+            if "assumption1" in raw[k]:
+                from ftibvs_jax.assumption1 import check_mode
+                check_mode(raw[k]["assumption1"], f"{k}.assumption1")
             for key in ("n", "seed"):
                 if key in raw[k]:
                     checks.integer(f"{k}.{key}", raw[k][key], lo=0 if key == "seed" else 1,

@@ -224,7 +224,7 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
         raise ValueError(f"search.periods has duplicates: {list(periods)}")
     for p in periods:                          # SimConfig checks the multiple of dt
         cfg.replace(control_period=p)
-    starts = _number("search.starts", s["starts"], 1, integer=True)
+    starts = _number("search.starts", s["starts"], 1, 2 ** 20, integer=True)
     if starts % len(periods):
         raise ValueError(f"search.starts ({starts}) must be a multiple of the number of periods ({len(periods)})")
     checks.choice("search.objective", s["objective"], OBJECTIVES)
@@ -242,10 +242,10 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
                                                control_period=periods[0]),
         meta=meta, layout=make_layout(base, d.get("bounds")), periods=periods,
         seed=seed, starts=starts,
-        steps=_number("search.steps", s["steps"], 0, integer=True),
+        steps=_number("search.steps", s["steps"], 0, 10 ** 6, integer=True),
         lr=_number("search.lr", s["lr"], 0.0, strict_lo=True),
         grad_mode=s["grad_mode"], objective=s["objective"], temperature=_number("search.temperature", s["temperature"], 0.0, strict_lo=True),
-        backtrack=_number("search.backtrack", s["backtrack"], 0, integer=True), restart=s["restart"],
+        backtrack=_number("search.backtrack", s["backtrack"], 0, 64, integer=True), restart=s["restart"],
         clearance=_number("assumptions.clearance", a["clearance"], unit="m"),
         separation=None if sep is None else _number("assumptions.separation", sep, 0.0, unit="m"),
         path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True, unit="s"),

@@ -222,8 +222,11 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
     periods = tuple(checks.numbers("search.periods", periods, lo=0.0, strict=True, unit="s: control periods"))
     if len(set(periods)) != len(periods):
         raise ValueError(f"search.periods has duplicates: {list(periods)}")
-    for p in periods:                          # SimConfig checks the multiple of dt
-        cfg.replace(control_period=p)
+    for i, p in enumerate(periods):            # SimConfig checks the range and the multiple of dt
+        try:
+            cfg.replace(control_period=p)
+        except ValueError as exc:
+            raise ValueError(f"search.periods[{i}] = {p!r} s: {exc}") from None
     starts = _number("search.starts", s["starts"], 1, 2 ** 20, integer=True)
     if starts % len(periods):
         raise ValueError(f"search.starts ({starts}) must be a multiple of the number of periods ({len(periods)})")

@@ -56,7 +56,7 @@ def real(name: str, v, lo=None, hi=None, lo_open=False, unit: str = "") -> float
         rng = "" if hi is None else f"<= {hi:g}"
     if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) or (
             hi is not None and x > hi):
-        raise ValueError(f"{name} must be a finite number {rng}{u}, got {short(v)}".replace("  ", " "))
+        raise ValueError(f"{name} must be a finite number{' ' + rng if rng else ''}{u}, got {short(v)}")
     return x
 
 
@@ -100,8 +100,12 @@ def number(where: str, v, lo=None, hi=None, integer: bool = False, strict: bool 
     if hi is not None:
         rng.append(f"{'<' if strict_hi else '<='} {hi}")
     want = f"{kind}{' ' + ' and '.join(rng) if rng else ''}{f' ({unit})' if unit else ''}{note}"
-    ok = (not is_bool(v) and isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v)
-          and (not integer or isinstance(v, (int, np.integer))))
+    ok = not is_bool(v) and isinstance(v, (int, np.integer) if integer else (int, float, np.integer, np.floating))
+    if ok and not integer:
+        try:                       # 10**400 is an int no float holds
+            ok = math.isfinite(float(v))
+        except OverflowError:
+            ok = False
     if ok and lo is not None:
         ok = v > lo if strict else v >= lo
     if ok and hi is not None:

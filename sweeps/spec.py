@@ -313,7 +313,7 @@ def _check_field(f: dict, cfg):
     if "path_step" in f:
         checks.number("obstacle_field.path_step", f["path_step"], lo=0.0, strict=True, unit="s")
     if "along" in f and f["along"][0] >= cfg.duration:
-        raise ValueError(f"obstacle_field.along starts at {f['along'][0]} s, after the end of the run ({cfg.duration} s)")
+        raise ValueError(f"obstacle_field.along starts at {f['along'][0]} s, after the end of the run (sim.duration = {cfg.duration} s)")
 
 
 def control_values(spec: SweepSpec, cfg) -> list:

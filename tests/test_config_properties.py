@@ -29,7 +29,7 @@ DOCS = {k: [tomllib.loads(p.read_text()) for p in files] for k, (_, files) in KI
 DEEP = 1.0
 for _ in range(5000):
     DEEP = [DEEP]
-HOSTILE = [True, False, "0.25", "fast", "", math.inf, -math.inf, math.nan, -1, -0.5, 0, 2 ** 70, 4.0,
+HOSTILE = [True, False, "0.25", "fast", "", math.inf, -math.inf, math.nan, -1, -0.5, 0, 2 ** 70, 10 ** 400, 4.0,
            DEEP, [DEEP], {"x": 1}, {}, [], [1.0, "2"], [True, 1.0], [math.inf, 1.0], 1e308]
 CHECK = settings(max_examples=40, deadline=None, database=None,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

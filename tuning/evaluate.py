@@ -283,7 +283,7 @@ def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hi
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         plotting.legend_outside(ax)
-        ax.set_title(f"{nm}: trajectories", fontsize=10)
+        ax.set_title(f"{plotting.plain(nm)}: trajectories", fontsize=10)
         files.append(Path(plotting.save_figure(fig, out / f"trajectories_{nm}.png", dpi=120)))
         fig, axs = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
         for i, (label, r) in enumerate(recs.items()):
@@ -298,6 +298,6 @@ def write_figures(out, prob, thetas: dict, grad_hist: dict | None = None, cma_hi
         for ax in axs:
             ax.grid(alpha=0.3)
         plotting.legend_outside(axs[0])
-        axs[0].set_title(rf"{nm}: errors (solid) and boundaries $\beta$ (thin dashed, same colour)", fontsize=10)
+        axs[0].set_title(rf"{plotting.plain(nm)}: errors (solid) and boundaries $\beta$ (thin dashed, same colour)", fontsize=10)
         files.append(Path(plotting.save_figure(fig, out / f"errors_{nm}.png", dpi=120)))
     return files

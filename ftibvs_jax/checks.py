@@ -134,7 +134,7 @@ def depth(where: str, v, limit: int = MAX_DEPTH):
         else:
             continue
         if d >= limit:
-            name = where + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path)
+            name = (where + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path)).lstrip(".")
             raise ValueError(f"{name}: lists or tables nested more than {limit} levels deep; no config "
                              f"field takes that (a number, a list of numbers or a table)")
         stack.extend((y, d + 1, path + (k,)) for k, y in items)

@@ -70,7 +70,7 @@ def read_toml(path: str | Path) -> dict:
     try:
         return depth("", doc)
     except ValueError as exc:
-        raise ValueError(f"{path}: {str(exc).lstrip('.')}") from None
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def check_keys(where: str, got, allowed) -> None:

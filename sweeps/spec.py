@@ -80,6 +80,7 @@ def check_count(where: str, v, lo: int = 1, hi: int = 2 ** 32) -> int:
 COUNTS = {"n": (1, 2 ** 32, "scenarios"), "chunk_size": (1, 2 ** 32, "scenarios per chunk file"),
           "max_attempts": (1, 10_000, "resampling rounds")}
 CONTROLLER_OPTS = ("freeze_h", "no_observer", "no_obstacles", "linear")
+MAX_FIELD_COUNT = 10_000   # obstacles of a random field (a sanity bound, not a memory estimate)
 
 
 def as_dist(where: str, v, shape=(), list_is="grid") -> dict:
@@ -293,7 +294,9 @@ def _check_field(f: dict, cfg):
     check_keys("[obstacle_field]", f, FIELD_KEYS)
     if "count" not in f:
         raise ValueError("[obstacle_field] needs count (the number of obstacles, an integer >= 1)")
-    checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles")
+    if checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles") > MAX_FIELD_COUNT:
+        raise ValueError(f"obstacle_field.count = {checks.short(f['count'])} obstacles: at most {MAX_FIELD_COUNT} "
+                         f"(each one is checked at every step of every scenario)")
     as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice")
     checks.choice("obstacle_field.placement", f.get("placement", "path"), ("path", "box"))
     checks.choice("obstacle_field.mode", f.get("mode", "replace"), ("replace", "add"))

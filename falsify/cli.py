@@ -58,6 +58,7 @@ def plot_comparison(traces, path, title="", causes=None):
     """
     import numpy as np
 
+    from ftibvs_jax import plotting
     from ftibvs_jax.plotting import pyplot, save_figure
 
     from .search import cause_name
@@ -112,7 +113,7 @@ def plot_comparison(traces, path, title="", causes=None):
     for a in ax:
         a.grid(alpha=0.3)
     if title:
-        fig.suptitle(title, fontsize=10)
+        fig.suptitle(plotting.plain(title), fontsize=10)   # a config name may hold a $
     return save_figure(fig, path, dpi=110)
 
 

@@ -45,6 +45,18 @@ def main(argv=None) -> int:
                          "default: the spec's `controllers` list, if any")
     a = ap.parse_args(argv)
     use_figure_args(a)
+    from ftibvs_jax import checks
+
+    def flags():   # the flags no loader reads: one line and exit 2, before JAX starts
+        for flag, v, lo, hi, what in (("--devices", a.devices, 1, 4096, "CPU host devices"),
+                                      ("--export-failures", a.export_failures, 0, 2 ** 32, "failures"),
+                                      ("--num-processes", a.num_processes, 1, 2 ** 20, "processes"),
+                                      ("--process-id", a.process_id, 0, 2 ** 20, "process index")):
+            if v is not None:
+                checks.integer(flag, v, lo=lo, hi=hi, what=what)
+    rc = run_main("ftibvs-sweep", flags, argv)
+    if rc:
+        return rc
     import jax
     if a.devices:
         jax.config.update("jax_num_cpu_devices", int(a.devices))

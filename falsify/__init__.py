@@ -3,6 +3,8 @@
 
 Modules: ``config`` (``load_config`` -> ``FalsifyProblem``), ``space`` (the box, points ->
 scenarios, the assumptions), ``search`` (gradient search and random baseline),
+``methods`` (the searches for rare failures of issue 20: many-start descent with restarts,
+MALA on the tempered failure distribution, the cross-entropy method; ``[search] method``),
 ``failures`` (saved, replayable failures), ``estimate`` (the failure probability over a box:
 cross-entropy importance sampling and plain Monte Carlo), ``cli`` (``ftibvs-falsify``)."""
 from .config import SEARCH_LEAVES, FalsifyProblem, Layout, load_config, make_layout

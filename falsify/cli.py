@@ -1,5 +1,10 @@
 """`ftibvs-falsify CONFIG --out DIR`: gradient falsification vs random sampling.
 
+The search is ``[search] method`` (``falsify.config.METHODS``): "gradient" (default, the
+issue-14 search), "descent", "mala", "cem" (``falsify.methods``) or "random"; the random
+baseline gets the rollouts the search spent (none for "random" itself). summary.json holds
+the search's record under its method's name and the baseline's under "random".
+
 Writes into DIR:
   summary.json      the config, the measured cost ratio, per method: rollouts, confirmed
                     failures, failures by cause and kind, worst exact margin, wall time;
@@ -10,7 +15,9 @@ Writes into DIR:
                     replay check (saved ones);
   failures/<id>/    scenario.toml (replay with `ftibvs simulate FILE --out D`), summary.json
                     (cause, time, kind, geometry, parameters) and the four figures;
-  run.json          the command's marker with its provenance (``ftibvs_jax.study``).
+  run.json          the command's marker with its provenance (``ftibvs_jax.study``);
+  gallery.csv, gallery.json, gallery/<id>/   with ``--gallery`` (or ``[output] gallery``):
+                    the failure modes (``falsify.gallery``), one replayable scenario each.
 
 summary.json also holds the full config (after the command-line overrides), the seed and
 the provenance record (package, jax/jaxlib versions, backend, git commit).
@@ -62,7 +69,8 @@ def plot_comparison(traces, path, title="", causes=None):
 
     from .search import cause_name
     plt = pyplot()
-    colors = {"gradient": "tab:red", "random": "tab:blue"}
+    colors = {"gradient": "tab:red", "random": "tab:blue", "descent": "tab:orange", "mala": "tab:purple",
+              "cem": "tab:green"}
     traces = [tr for tr in traces if tr.rollouts]
     if causes is None:
         causes = {tr.method: dict(Counter(cause_name(f.status) for f in tr.found)) for tr in traces}
@@ -141,9 +149,12 @@ def redraw(folder, title=None):
     return plot_comparison(list(traces.values()), folder / "comparison.png", title, causes)
 
 
-def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> dict:
-    """Run the gradient search, the random baseline, save confirmed failures; returns the summary.
-    ``config``: the parsed config (with overrides) recorded in summary.json and run.json."""
+def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gallery=None) -> dict:
+    """Run the search of ``[search] method`` (default the gradient search), the random
+    baseline with the same rollouts, save confirmed failures; returns the summary.
+    ``config``: the parsed config (with overrides) recorded in summary.json and run.json;
+    ``gallery`` (default ``[output] gallery``): also the gallery of failure modes
+    (``falsify.gallery.write_gallery``: DIR/gallery.csv, gallery.json, gallery/<id>/)."""
     import io
 
     import numpy as np
@@ -151,31 +162,35 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
     from ftibvs_jax.study import atomic_json, atomic_write, claim_folder, provenance
 
     from .failures import save_failure
-    from .search import cause_name, distinct_failures, gradient_search, measure_ratio, random_search
+    from .methods import default_budget, measure_train_ratio, run_method
+    from .search import cause_name, distinct_failures, measure_ratio, random_search
     from .space import feasibility, from_box, sample_valid
     out = Path(out_dir)
     claim_folder(out, "falsify", None, {"name": prob.name, "config": config, "seed": prob.seed})
     figures = prob.figures if figures is None else figures
     baseline = prob.baseline if baseline is None else baseline
-    log(f"{prob.name}: {prob.layout.dim} searched parameters, {prob.starts} starts x {prob.steps} steps, "
-        f"periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {prob.grad_mode} gradients")
+    method = prob.method
+    log(f"{prob.name}: {prob.layout.dim} searched parameters, search {method}, {prob.starts} starts x "
+        f"{prob.steps} steps, periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {prob.grad_mode} gradients")
     t0 = time.perf_counter()
     rng = np.random.default_rng(prob.seed + 2)
     z = from_box(sample_valid(prob, prob.starts // len(prob.periods), rng), prob.low, prob.high)
-    if prob.ratio:                        # given: skip the measurement (and its extra compile)
+    if method in ("cem", "random"):       # no gradient: nothing to measure
+        ratio, timing = 0.0, None
+    elif prob.ratio:                      # given: skip the measurement (and its extra compile)
         ratio, timing = prob.ratio, None
         log(f"  cost of a gradient step: {ratio:.2f} rollouts (baseline.ratio)")
     else:
-        ratio, timing = measure_ratio(prob, z)
+        ratio, timing = (measure_ratio if method == "gradient" else measure_train_ratio)(prob, z)
         log(f"  cost of a gradient step: {ratio:.2f} rollouts (measured {timing['measured_ratio']:.2f}: "
             f"grad {timing['grad_s']:.2f} s, forward {timing['forward_s']:.2f} s for {len(z)} starts)")
     tg = time.perf_counter()
-    grad_tr = gradient_search(prob, ratio, log=log)
+    grad_tr = run_method(prob, method, ratio, default_budget(prob, ratio), log=log)
     t_grad = time.perf_counter() - tg
     budget = grad_tr.rollouts[-1] if grad_tr.rollouts else 0.0
     traces = [grad_tr]
     t_rand = 0.0
-    if baseline and budget > 0:
+    if baseline and budget > 0 and method != "random":
         tr0 = time.perf_counter()
         traces.append(random_search(prob, budget, log=log))
         t_rand = time.perf_counter() - tr0
@@ -205,7 +220,15 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
         for b, (c, n, m) in enumerate(zip(tr.rollouts, tr.failures, tr.worst)):
             w.writerow([tr.method, b, round(c, 2), n, round(m, 6)])
     atomic_write(out / "history.csv", buf.getvalue())
-    fig = Path(plot_comparison(traces, out / "comparison.png", f"{prob.name}: gradient falsification vs random sampling"))
+    gallery = prob.gallery if gallery is None else gallery
+    modes = None
+    if gallery:
+        from .gallery import write_gallery
+        modes = write_gallery(prob, [f for tr in traces for f in tr.found], out, prob.gallery_radius,
+                              figures=figures, log=log)
+    title = (f"{prob.name}: gradient falsification vs random sampling" if method == "gradient"
+             else f"{prob.name}: {method} search vs random sampling")
+    fig = Path(plot_comparison(traces, out / "comparison.png", title))
 
     def per_method(tr, wall):
         rs = [r for r in rows if r["source"] == tr.method]
@@ -222,15 +245,19 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None) -> d
             "duration": prob.cfg.duration, "dt": prob.cfg.dt, "starts": prob.starts, "steps": prob.steps,
             "lr": prob.lr, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
             "cost_ratio": ratio, "timing": timing, "feasible_fraction": feasibility(prob),
-            "gradient": per_method(grad_tr, t_grad),
-            "random": per_method(traces[1], t_rand) if len(traces) > 1 else None,
+            "method": method, "budget": budget,
+            method: per_method(grad_tr, t_grad),
+            **({} if method == "random" else
+               {"random": per_method(traces[1], t_rand) if len(traces) > 1 else None}),
+            "gallery": None if modes is None else [{k: m[k] for k in ("id", "cause", "size", "time", "source")}
+                                                   for m in modes],
             "saved": sorted(saved), "all_replays_match": all(s["replay_matches"] for s in saved.values()),
             "wall_s": round(time.perf_counter() - t0, 2),
             "seed": prob.seed, "config": config,
             "provenance": provenance(config=config, seeds={"seed": prob.seed})}
     atomic_json(out / "summary.json", summ)
-    g, r = summ["gradient"], summ["random"]
-    log(f"gradient: {g['failures']} failures in {g['rollouts']:.0f} rollouts {g['by_cause']}, worst margin "
+    g, r = summ[method], (summ["random"] if method != "random" else None)
+    log(f"{method}: {g['failures']} failures in {g['rollouts']:.0f} rollouts {g['by_cause']}, worst margin "
         f"{g['worst_margin']:.4f}" + ("" if r is None else
                                       f"; random: {r['failures']} failures {r['by_cause']}, worst margin "
                                       f"{r['worst_margin']:.4f}"))
@@ -310,9 +337,13 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", "--n", dest="starts", type=int, help="override search.starts (the number of starts)")
     ap.add_argument("--steps", type=int, help="override search.steps")
     ap.add_argument("--seed", type=int, help="override seed")
+    ap.add_argument("--method", help="override search.method (gradient, descent, mala, cem, random)")
+    ap.add_argument("--budget", type=float, help="override search.budget (rollouts)")
     ap.add_argument("--duration", type=float, help="override sim.duration (s)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the random-sampling baseline")
     ap.add_argument("--no-figures", action="store_true", help="save failures without figures")
+    ap.add_argument("--gallery", action="store_true",
+                    help="also cluster the confirmed failures into modes, one replayable scenario each (gallery/)")
     ap.add_argument("--estimate", action="store_true",
                     help="estimate the failure probability over the box (CE importance sampling) instead")
     ap.add_argument("--n-final", type=int, default=2048, help="--estimate: samples of the final IS stage")
@@ -328,6 +359,7 @@ def main(argv=None) -> int:
     from .config import load_config
     over = {}
     for k, v in (("search.starts", args.starts), ("search.steps", args.steps), ("seed", args.seed),
+                 ("search.method", args.method), ("search.budget", args.budget),
                  ("sim.duration", args.duration)):
         if v is not None:
             over[k] = v
@@ -355,7 +387,8 @@ def main(argv=None) -> int:
                              rho=args.rho, mc=args.mc, gains=gains, config=config_dict(args.config, over))
                 return 0
             run(prob, args.out, figures=False if args.no_figures else None,
-                baseline=False if args.no_baseline else None, config=config_dict(args.config, over))
+                baseline=False if args.no_baseline else None, config=config_dict(args.config, over),
+                gallery=True if args.gallery else None)
         return 0
     # an OSError while writing (a read-only folder, a full disk) is one line too
     return run_main("ftibvs-falsify", body, argv, resumable=False, errors=(ValueError, OSError))

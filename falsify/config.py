@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 import ftibvs_jax as fj
-from ftibvs_jax.checks import number
+from ftibvs_jax.checks import boolean, choice, number
 from ftibvs_jax.continuation import make_continuation
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from sweeps.sampling import broadcast_number, parse_path
@@ -30,11 +30,21 @@ TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions
 DEFAULT_SURROGATE = {"smooth_sig": 0.01}
 SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
                "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
-               "restart": True}
+               "restart": True, "method": "gradient", "budget": 0,
+               # descent (falsify.methods): restart a start whose best J improved < min_improve in patience steps
+               # a failed start restarts at its failure + N(0, restart_jitter^2) in logit units (0: a fresh draw)
+               "patience": 3, "min_improve": 0.01, "restart_jitter": 0.3,
+               # mala: temperature T of exp(-[margin]_+ / T), the initial Langevin step (logit units^2)
+               # and the rate of its per-chain adaptation toward an acceptance of 0.574
+               "tempering": 0.1, "step_size": 0.05, "adapt": 1.0,
+               # cem: samples per iteration, elite fraction, parameter smoothing, defensive weight
+               "cem_batch": 128, "cem_rho": 0.1, "cem_smoothing": 1.0, "cem_defensive": 0.1}
 OBJECTIVES = ("hard", "smooth")
+# [search] method: the issue-14 gradient search, the searches of falsify.methods, random sampling
+METHODS = ("gradient", "descent", "mala", "cem", "random")
 ASSUMPTION_KEYS = {"clearance": 0.0, "separation": None, "path_step": 0.05}
 BASELINE_KEYS = {"enabled": True, "ratio": 0.0}
-OUTPUT_KEYS = {"figures": True, "max_saved": 12}
+OUTPUT_KEYS = {"figures": True, "max_saved": 12, "gallery": False, "gallery_radius": 0.1}
 GRAD_MODES = ("reverse", "forward")
 
 
@@ -85,6 +95,20 @@ class FalsifyProblem:
     figures: bool
     max_saved: int
     continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation]
+    method: str = "gradient"  # [search] method (METHODS)
+    budget: float = 0.0       # rollouts of a method (0: starts x steps x (ratio + 1))
+    patience: int = 3
+    min_improve: float = 0.01
+    restart_jitter: float = 0.3
+    adapt: float = 1.0
+    tempering: float = 0.1
+    step_size: float = 0.05
+    cem_batch: int = 128
+    cem_rho: float = 0.1
+    cem_smoothing: float = 1.0
+    cem_defensive: float = 0.1
+    gallery: bool = False     # [output] gallery: cluster the failures, one scenario per mode (falsify.gallery)
+    gallery_radius: float = 0.1
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
@@ -114,9 +138,9 @@ def _table(d, where, defaults):
     return {**defaults, **d}
 
 
-def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False):
+def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False, strict_hi=False, note=""):
     """``checks.number`` as an int (``integer``) or a float."""
-    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo)
+    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo, strict_hi=strict_hi, note=note)
     return int(v) if integer else float(v)
 
 
@@ -208,10 +232,12 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         raise ValueError(f"search.starts ({starts}) must be a multiple of the number of periods ({len(periods)})")
     if s["objective"] not in OBJECTIVES:
         raise ValueError(f"search.objective must be one of {OBJECTIVES}, got {s['objective']!r}")
+    method = choice("search.method", s["method"], METHODS)
     if s["grad_mode"] not in GRAD_MODES:
         raise ValueError(f"search.grad_mode must be one of {GRAD_MODES}, got {s['grad_mode']!r}")
     if not isinstance(s["restart"], bool) or not isinstance(bl["enabled"], bool) or not isinstance(out["figures"], bool):
         raise ValueError("search.restart, baseline.enabled and output.figures must be true or false")
+    boolean("output.gallery", out["gallery"])
     sep = a["separation"]
     # the search's surrogate: [surrogate] / [continuation] (ftibvs_jax.continuation), else DEFAULT_SURROGATE
     sur = d.get("surrogate", None if "continuation" in d else DEFAULT_SURROGATE)
@@ -231,7 +257,21 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True),
         baseline=bl["enabled"], ratio=_number("baseline.ratio", bl["ratio"], 0.0),
         figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, integer=True),
-        continuation=cont)
+        continuation=cont, method=method,
+        budget=_number("search.budget", s["budget"], 0.0, note=" rollouts (0: starts x steps x (ratio + 1))"),
+        patience=_number("search.patience", s["patience"], 1, integer=True, note=" steps"),
+        min_improve=_number("search.min_improve", s["min_improve"], 0.0, note=" (normalised margin)"),
+        restart_jitter=_number("search.restart_jitter", s["restart_jitter"], 0.0, note=" (logit units)"),
+        adapt=_number("search.adapt", s["adapt"], 0.0),
+        tempering=_number("search.tempering", s["tempering"], 0.0, strict_lo=True, note=" (normalised margin)"),
+        step_size=_number("search.step_size", s["step_size"], 0.0, strict_lo=True, note=" (logit units squared)"),
+        cem_batch=_number("search.cem_batch", s["cem_batch"], 2, integer=True, note=" samples"),
+        cem_rho=_number("search.cem_rho", s["cem_rho"], 0.0, strict_lo=True, hi=1.0, strict_hi=True),
+        cem_smoothing=_number("search.cem_smoothing", s["cem_smoothing"], 0.0, strict_lo=True, hi=1.0),
+        cem_defensive=_number("search.cem_defensive", s["cem_defensive"], 0.0, strict_lo=True, hi=1.0),
+        gallery=out["gallery"],
+        gallery_radius=_number("output.gallery_radius", out["gallery_radius"], 0.0, strict_lo=True, hi=1.0,
+                               note=" (box units, max norm)"))
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "
                          f"forward and a backward pass), got {prob.ratio}")

@@ -4,7 +4,8 @@ and every study config. A bad value is a ValueError naming the key and the allow
 - ``real``, ``integer``, ``boolean``: a value converted to float / int / bool (the SimConfig
   and scenario fields; ranges formatted ``%g``);
 - ``number``: a number returned as given, with open or closed bounds and a note (the study
-  configs and the design command).
+  configs and the design command);
+- ``choice``: one of a set of strings (e.g. the falsification's ``search.method``).
 
 Booleans and strings are never numbers (TOML ``true`` or ``"1.5"``). Imports nothing of the
 project (docs/design.md §2: the floor under the model and the toolbox).
@@ -88,4 +89,11 @@ def number(where: str, v, lo=None, hi=None, integer: bool = False, strict: bool 
         ok = v < hi if strict_hi else v <= hi
     if not ok:
         raise ValueError(f"{where} must be {want}, got {v!r}")
+    return v
+
+
+def choice(where: str, v, allowed, note: str = "") -> str:
+    """``v`` if it is one of the strings ``allowed``; else ValueError naming ``where`` and them."""
+    if not isinstance(v, str) or v not in allowed:
+        raise ValueError(f"{where} must be one of {list(allowed)}{note}, got {short(v)}")
     return v

@@ -1,5 +1,6 @@
 """Tests of falsify.estimate (issue 20, part 3): the CE importance-sampling estimator of a
-failure probability and the plain Monte-Carlo helper.
+failure probability and the plain Monte-Carlo helper; and the CEM search (part 2) on the
+same real box (``test_cem_search_on_the_real_box``).
 
 (a) Toy problems, no simulator: the proposal's density / weights and the Beta fit against
 independent NumPy formulas, the IS stage against a direct NumPy computation, unbiasedness
@@ -177,6 +178,24 @@ def test_end_to_end_ce_is_overlaps_mc(tmp_path):
     assert rec["ce_is"]["rollouts"] <= 3 * 256 and rec["mc"]["rollouts"] == 256
     assert json.loads((out / "run.json").read_text())["kind"] == "falsify-estimate"
     assert fcli.main([str(cfg), "--estimate", "--out", str(tmp_path / "e2"), "--gain", "nope=1"]) == 2
+
+
+def test_cem_search_on_the_real_box(tmp_path):
+    """``[search] method = "cem"`` through ``ftibvs-falsify``'s run on the same box (the same
+    compiled exact program, batch 256): confirmed failures, one rollout per valid sample."""
+    from falsify import methods
+    d = corner_box()
+    d.update(search={"method": "cem", "cem_batch": 256, "budget": 512},
+             baseline={"enabled": False}, output={"figures": False, "max_saved": 0})
+    prob = load_config(d)
+    summ = fcli.run(prob, tmp_path / "cem", log=lambda *a: None)
+    c = summ["cem"]
+    assert summ["method"] == "cem" and "random" not in summ and summ["cost_ratio"] == 0.0
+    assert c["rollouts"] == 512 and c["failures"] >= 1 and 1 <= c["distinct_failures"] <= c["failures"]
+    assert set(c["by_cause"]) <= {"boundary", "fov"}
+    tr = methods.cem_search(prob, 256, log=lambda *a: None)       # the same seed: the same first batch
+    first = (tmp_path / "cem" / "history.csv").read_text().splitlines()[1].split(",")
+    assert first[0] == "cem" and float(first[2]) == tr.rollouts[0] == 256 and int(first[3]) == len(tr.found)
 
 
 def test_few_failures_are_flagged():

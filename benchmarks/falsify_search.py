@@ -2,6 +2,7 @@
 
     python benchmarks/falsify_search.py falsify/configs/case2_rare.toml --seeds 3 --budget 3000
     python benchmarks/falsify_search.py falsify/configs/case2_edge.toml --seeds 3 --budget 3000 --json F
+    python benchmarks/falsify_search.py --combine F1 F2      # the tables of two runs (seeds split)
 
 Every method (``--methods``, default descent, mala, cem, random; ``falsify.methods.run_method``)
 gets the same budget of counted rollouts per seed: a training-mode gradient of a batch of
@@ -71,8 +72,9 @@ def compare(path, seeds, budget, methods=METHODS, ratio=None, over=None, log=lam
 
 def format_tables(res: dict) -> str:
     rows = res["rows"]
+    ratio = " / ".join(f"{r:.2f}" for r in res.get("ratio_per_part", [res["ratio"]]))
     out = [f"{res['config']}: budget {res['budget']:.0f} rollouts per method and seed, seeds {res['seeds']}; "
-           f"a training-mode gradient = {res['ratio']:.2f} rollouts per row (+1 exact confirmation), "
+           f"a training-mode gradient = {ratio} rollouts per row (+1 exact confirmation), "
            f"{res['starts']} starts / chains, surrogate {res['surrogate']}, objective {res['objective']}, "
            f"MALA T = {res['tempering']}, CEM batch {res['cem_batch']}", "",
            "| method | rollouts (all seeds) | confirmed failures | distinct | distinct / 1000 rollouts "
@@ -95,8 +97,11 @@ def format_tables(res: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("config")
-    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..S-1")
+    ap.add_argument("config", nargs="?")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds FIRST..FIRST+S-1")
+    ap.add_argument("--first-seed", type=int, default=0, help="the first seed (split a long run in two)")
+    ap.add_argument("--combine", nargs="+", metavar="JSON",
+                    help="print the tables of these --json files together (the same config and budget), run nothing")
     ap.add_argument("--budget", type=float, default=3000.0, help="counted rollouts per method and seed")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated (falsify.config.METHODS)")
     ap.add_argument("--ratio", type=float, help="the cost of a gradient row in rollouts (default: measured)")
@@ -106,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--verbose", action="store_true")
     a = ap.parse_args(argv)
+    if a.combine:
+        a.config = a.config or ""
     import jax
     jax.config.update("jax_enable_x64", True)
     over = {}
@@ -119,6 +126,12 @@ def main(argv=None) -> int:
             except ValueError:
                 pass
         over[k] = v
+    if a.combine:
+        parts = [json.loads(Path(f).read_text())["compare"] for f in a.combine]
+        res = {**parts[0], "rows": [r for p in parts for r in p["rows"]], "seeds": [s for p in parts for s in p["seeds"]],
+               "ratio_per_part": [p["ratio"] for p in parts]}
+        print(format_tables(res))
+        return 0
     res = {}
     if a.rate:
         from falsify import load_config
@@ -130,7 +143,7 @@ def main(argv=None) -> int:
               f"{100 * fr['rate']:.2f} % (95 % CI {100 * fr['ci95'][0]:.2f}-{100 * fr['ci95'][1]:.2f} %), "
               f"causes {fr['causes']} ({time.perf_counter() - t0:.0f} s)", flush=True)
     t0 = time.perf_counter()
-    res["compare"] = compare(a.config, range(a.seeds), a.budget, tuple(a.methods.split(",")), a.ratio, over,
+    res["compare"] = compare(a.config, range(a.first_seed, a.first_seed + a.seeds), a.budget, tuple(a.methods.split(",")), a.ratio, over,
                              log=print if a.verbose else (lambda *x: None))
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     print(format_tables(res["compare"]), f"\n({res['wall_s']:.0f} s)", flush=True)

@@ -19,10 +19,13 @@ negative, so J < 0 roughly where a margin event happened; "smooth": the soft-min
 time-soft-minima -log(pen_k / T), which see every instant of the unfrozen run).
 
 * ``descent``: many-start Adam on J in the box's logit coordinates z (x = low + (high -
-  low) sigmoid(z)), backtracked into the valid set like ``gradient_search``. A start is
-  restarted from a fresh uniform valid draw (its Adam moments reset) when its exact rollout
-  failed, and when it has *stalled*: its best J improved by less than ``min_improve`` over
-  the last ``patience`` steps (the margin floor of issue 14).
+  low) sigmoid(z)), backtracked into the valid set like ``gradient_search``. A start whose
+  exact rollout failed restarts beside its failure (z + N(0, ``restart_jitter``^2), a fresh
+  draw where that is invalid or ``restart_jitter`` = 0): the failure sets found here are
+  thin sheets or slabs, and a jittered restart lands on another part of one within a step
+  or two. A start restarts from a fresh uniform valid draw (its Adam moments reset in
+  both cases) when it has *stalled*: its best J improved by less than ``min_improve``
+  over the last ``patience`` steps (the margin floor of issue 14).
 * ``mala``: Metropolis-adjusted Langevin chains on the tempered failure distribution
 
       pi(x) ~ p0(x) exp(-[m(x)]_+ / T),   p0 uniform on the valid box,
@@ -32,9 +35,10 @@ time-soft-minima -log(pen_k / T), which see every instant of the unfrozen run).
   m = J of the training-mode rollout, set to min(J, 0) where the exact law fails (so a
   confirmed failure has the top density; m is a deterministic function of z, and the
   Metropolis-Hastings correction makes the chain exact for pi whatever the drift). The
-  proposal z' = z + eps grad log pi(z) + sqrt(2 eps) xi; eps is adapted per chain toward
-  an acceptance of ``MALA_ACCEPT`` (Robbins-Monro on log eps, so the chain is adaptive:
-  fine for a search, not for an estimate). Each step costs one gradient (``ratio``) and
+  proposal z' = z + eps grad log pi(z) + sqrt(2 eps) xi; eps (from ``step_size``) is
+  adapted per chain toward an acceptance of ``MALA_ACCEPT`` (log eps += ``adapt`` (a -
+  MALA_ACCEPT) each step, so the chain is adaptive: fine for a search, not for an
+  estimate). The chains stop after ``MAX_IDLE`` steps in a row without a valid proposal. Each step costs one gradient (``ratio``) and
   one exact rollout per valid proposal. Inside the failure set pi is flat, so the chains
   wander through it and keep finding *distinct* failures.
 * ``cem``: the cross-entropy method over the box, the gradient-free contender, with the

@@ -182,20 +182,18 @@ def test_end_to_end_ce_is_overlaps_mc(tmp_path):
 
 def test_cem_search_on_the_real_box(tmp_path):
     """``[search] method = "cem"`` through ``ftibvs-falsify``'s run on the same box (the same
-    compiled exact program, batch 256): confirmed failures, one rollout per valid sample."""
-    from falsify import methods
+    compiled exact program, batch 256; one batch, the CE adaptation is tested on the toy of
+    test_search.py): exact failures, one rollout per valid sample, the records agree."""
     d = corner_box()
-    d.update(search={"method": "cem", "cem_batch": 256, "budget": 512},
+    d.update(search={"method": "cem", "cem_batch": 256, "budget": 256},
              baseline={"enabled": False}, output={"figures": False, "max_saved": 0})
-    prob = load_config(d)
-    summ = fcli.run(prob, tmp_path / "cem", log=lambda *a: None)
+    summ = fcli.run(load_config(d), tmp_path / "cem", log=lambda *a: None)
     c = summ["cem"]
-    assert summ["method"] == "cem" and "random" not in summ and summ["cost_ratio"] == 0.0
-    assert c["rollouts"] == 512 and c["failures"] >= 1 and 1 <= c["distinct_failures"] <= c["failures"]
-    assert set(c["by_cause"]) <= {"boundary", "fov"}
-    tr = methods.cem_search(prob, 256, log=lambda *a: None)       # the same seed: the same first batch
-    first = (tmp_path / "cem" / "history.csv").read_text().splitlines()[1].split(",")
-    assert first[0] == "cem" and float(first[2]) == tr.rollouts[0] == 256 and int(first[3]) == len(tr.found)
+    assert summ["method"] == "cem" and summ["random"] is None and summ["cost_ratio"] == 0.0
+    assert c["rollouts"] == 256 and c["failures"] >= 1 and 1 <= c["distinct_failures"] <= c["failures"]
+    assert set(c["by_cause"]) <= {"boundary", "fov"} and sum(c["by_cause"].values()) == c["failures"]
+    rows = (tmp_path / "cem" / "history.csv").read_text().splitlines()[1:]
+    assert len(rows) == 1 and rows[0].split(",")[:4] == ["cem", "0", "256.0", str(c["failures"])]
 
 
 def test_few_failures_are_flagged():

@@ -43,7 +43,9 @@ def clusters(found: list, low, high, radius: float = GALLERY_RADIUS) -> list[dic
                 parent[a] = parent[parent[a]]
                 a = parent[a]
             return a
-        D = np.max(np.abs(U[:, None, :] - U[None, :, :]), axis=2)
+        D = np.zeros((n, n))
+        for d in range(U.shape[1]):          # max-norm distances, one coordinate at a time (memory n^2)
+            D = np.maximum(D, np.abs(U[:, None, d] - U[None, :, d]))
         for a, b in zip(*np.nonzero(np.triu(D <= radius, 1))):
             parent[root(a)] = root(b)
         groups = {}

@@ -139,7 +139,7 @@ def test_search_keys_are_validated(over, msg):
 
 def test_shipped_edge_box_loads():
     p = load_config("case2_edge")
-    assert p.method == "mala" and p.layout.names == ("robots.follower0[2]", "robots.follower0[1]", "leader.omega[0]")
+    assert p.method == "cem" and p.budget == 1000 and p.layout.names == ("robots.follower0[2]", "robots.follower0[1]", "leader.omega[0]")
 
 
 def test_gallery_clusters_by_cause_and_place_and_writes_scenarios(prob, tmp_path):

@@ -31,11 +31,21 @@ TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions
 DEFAULT_SURROGATE = {"smooth_sig": 0.01}
 SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
                "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
-               "restart": True}
+               "restart": True, "method": "gradient", "budget": 0,
+               # descent (falsify.methods): restart a start whose best J improved < min_improve in patience steps
+               # a failed start restarts at its failure + N(0, restart_jitter^2) in logit units (0: a fresh draw)
+               "patience": 3, "min_improve": 0.01, "restart_jitter": 0.3,
+               # mala: temperature T of exp(-[margin]_+ / T), the initial Langevin step (logit units^2)
+               # and the rate of its per-chain adaptation toward an acceptance of 0.574
+               "tempering": 0.1, "step_size": 0.05, "adapt": 1.0,
+               # cem: samples per iteration, elite fraction, parameter smoothing, defensive weight
+               "cem_batch": 128, "cem_rho": 0.1, "cem_smoothing": 1.0, "cem_defensive": 0.1}
 OBJECTIVES = ("hard", "smooth")
+# [search] method: the issue-14 gradient search, the searches of falsify.methods, random sampling
+METHODS = ("gradient", "descent", "mala", "cem", "random")
 ASSUMPTION_KEYS = {"clearance": 0.0, "separation": None, "path_step": 0.05}
 BASELINE_KEYS = {"enabled": True, "ratio": 0.0}
-OUTPUT_KEYS = {"figures": True, "max_saved": 12}
+OUTPUT_KEYS = {"figures": True, "max_saved": 12, "gallery": False, "gallery_radius": 0.1}
 GRAD_MODES = ("reverse", "forward")
 
 
@@ -86,6 +96,20 @@ class FalsifyProblem:
     figures: bool
     max_saved: int
     continuation: Any = None  # ftibvs_jax.continuation.Continuation of [surrogate] / [continuation]
+    method: str = "gradient"  # [search] method (METHODS)
+    budget: float = 0.0       # rollouts of a method (0: starts x steps x (ratio + 1))
+    patience: int = 3
+    min_improve: float = 0.01
+    restart_jitter: float = 0.3
+    adapt: float = 1.0
+    tempering: float = 0.1
+    step_size: float = 0.05
+    cem_batch: int = 128
+    cem_rho: float = 0.1
+    cem_smoothing: float = 1.0
+    cem_defensive: float = 0.1
+    gallery: bool = False     # [output] gallery: cluster the failures, one scenario per mode (falsify.gallery)
+    gallery_radius: float = 0.1
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
@@ -113,9 +137,9 @@ def _table(d, where, defaults):
     return {**defaults, **d}
 
 
-def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False, unit=""):
+def _number(where, v, lo=None, hi=None, integer=False, strict_lo=False, strict_hi=False, note="", unit=""):
     """``checks.number`` as an int (``integer``) or a float."""
-    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo, unit=unit)
+    v = number(where, v, lo=lo, hi=hi, integer=integer, strict=strict_lo, strict_hi=strict_hi, note=note, unit=unit)
     return int(v) if integer else float(v)
 
 
@@ -235,6 +259,8 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
     for where, v in (("search.restart", s["restart"]), ("baseline.enabled", bl["enabled"]),
                      ("output.figures", out["figures"])):
         checks.boolean(where, v)
+    method = checks.choice("search.method", s["method"], METHODS)
+    checks.boolean("output.gallery", out["gallery"])
     sep = a["separation"]
     # the search's surrogate: [surrogate] / [continuation] (ftibvs_jax.continuation), else DEFAULT_SURROGATE
     sur = d.get("surrogate", None if "continuation" in d else DEFAULT_SURROGATE)
@@ -254,7 +280,21 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
         path_step=_number("assumptions.path_step", a["path_step"], 0.0, strict_lo=True, unit="s"),
         baseline=bl["enabled"], ratio=_number("baseline.ratio", bl["ratio"], 0.0),
         figures=out["figures"], max_saved=_number("output.max_saved", out["max_saved"], 0, 10_000, integer=True),
-        continuation=cont)
+        continuation=cont, method=method,
+        budget=_number("search.budget", s["budget"], 0.0, 1e9, note=" rollouts (0: starts x steps x (ratio + 1))"),
+        patience=_number("search.patience", s["patience"], 1, 10 ** 6, integer=True, note=" steps"),
+        min_improve=_number("search.min_improve", s["min_improve"], 0.0, note=" (normalised margin)"),
+        restart_jitter=_number("search.restart_jitter", s["restart_jitter"], 0.0, note=" (logit units)"),
+        adapt=_number("search.adapt", s["adapt"], 0.0),
+        tempering=_number("search.tempering", s["tempering"], 0.0, strict_lo=True, note=" (normalised margin)"),
+        step_size=_number("search.step_size", s["step_size"], 0.0, strict_lo=True, note=" (logit units squared)"),
+        cem_batch=_number("search.cem_batch", s["cem_batch"], 2, 2 ** 20, integer=True, note=" samples"),
+        cem_rho=_number("search.cem_rho", s["cem_rho"], 0.0, strict_lo=True, hi=1.0, strict_hi=True),
+        cem_smoothing=_number("search.cem_smoothing", s["cem_smoothing"], 0.0, strict_lo=True, hi=1.0),
+        cem_defensive=_number("search.cem_defensive", s["cem_defensive"], 0.0, strict_lo=True, hi=1.0),
+        gallery=out["gallery"],
+        gallery_radius=_number("output.gallery_radius", out["gallery_radius"], 0.0, strict_lo=True, hi=1.0,
+                               note=" (box units, max norm)"))
     if prob.ratio and prob.ratio < 2:
         raise ValueError(f"baseline.ratio must be 0 (measure) or >= 2 (a gradient step costs at least a "
                          f"forward and a backward pass), got {prob.ratio}")

@@ -1,5 +1,6 @@
 """Tests of falsify.estimate (issue 20, part 3): the CE importance-sampling estimator of a
-failure probability and the plain Monte-Carlo helper.
+failure probability and the plain Monte-Carlo helper; and the CEM search (part 2) on the
+same real box (``test_cem_search_on_the_real_box``).
 
 (a) Toy problems, no simulator: the proposal's density / weights and the Beta fit against
 independent NumPy formulas, the IS stage against a direct NumPy computation, unbiasedness
@@ -177,6 +178,22 @@ def test_end_to_end_ce_is_overlaps_mc(tmp_path):
     assert rec["ce_is"]["rollouts"] <= 3 * 256 and rec["mc"]["rollouts"] == 256
     assert json.loads((out / "run.json").read_text())["kind"] == "falsify-estimate"
     assert fcli.main([str(cfg), "--estimate", "--out", str(tmp_path / "e2"), "--gain", "nope=1"]) == 2
+
+
+def test_cem_search_on_the_real_box(tmp_path):
+    """``[search] method = "cem"`` through ``ftibvs-falsify``'s run on the same box (the same
+    compiled exact program, batch 256; one batch, the CE adaptation is tested on the toy of
+    test_search.py): exact failures, one rollout per valid sample, the records agree."""
+    d = corner_box()
+    d.update(search={"method": "cem", "cem_batch": 256, "budget": 256},
+             baseline={"enabled": False}, output={"figures": False, "max_saved": 0})
+    summ = fcli.run(load_config(d), tmp_path / "cem", log=lambda *a: None)
+    c = summ["cem"]
+    assert summ["method"] == "cem" and summ["random"] is None and summ["cost_ratio"] == 0.0
+    assert c["rollouts"] == 256 and c["failures"] >= 1 and 1 <= c["distinct_failures"] <= c["failures"]
+    assert set(c["by_cause"]) <= {"boundary", "fov"} and sum(c["by_cause"].values()) == c["failures"]
+    rows = (tmp_path / "cem" / "history.csv").read_text().splitlines()[1:]
+    assert len(rows) == 1 and rows[0].split(",")[:4] == ["cem", "0", "256.0", str(c["failures"])]
 
 
 def test_few_failures_are_flagged():

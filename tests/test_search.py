@@ -122,12 +122,12 @@ def test_run_method_dispatch_and_budget(prob):
 @pytest.mark.parametrize("over, msg", [
     ({"method": "hmc"}, "search.method must be one of ['gradient', 'descent', 'mala', 'cem', 'random'], got 'hmc'"),
     ({"method": 3}, "search.method must be one of"),
-    ({"budget": -1}, "search.budget must be a finite number >= 0.0 rollouts"),
+    ({"budget": -1}, "search.budget must be a finite number >= 0.0 and <= 1000000000.0 rollouts"),
     ({"tempering": 0.0}, "search.tempering must be a finite number > 0.0"),
     ({"step_size": "big"}, "search.step_size must be a finite number > 0.0"),
     ({"cem_rho": 1.0}, "search.cem_rho must be a finite number > 0.0 and < 1.0"),
-    ({"cem_batch": 1}, "search.cem_batch must be an integer >= 2 samples"),
-    ({"patience": 0}, "search.patience must be an integer >= 1 steps"),
+    ({"cem_batch": 1}, "search.cem_batch must be an integer >= 2 and <= 1048576 samples"),
+    ({"patience": 0}, "search.patience must be an integer >= 1 and <= 1000000 steps"),
     ({"cem_defensive": 0.0}, "search.cem_defensive must be a finite number > 0.0 and <= 1.0"),
     ({"restart_jitter": -0.1}, "search.restart_jitter must be a finite number >= 0.0"),
 ])

@@ -75,10 +75,14 @@ def table_row(name, sw, out, delta):
     flag = near_margin(s32, out["float32"]["mins"], delta)
     fixed = np.where(flag, s64, s32)           # the recheck re-runs the flagged ones in float64
     k32, k64, kfx = (int(np.sum(s == 0)) for s in (s32, s64, fixed))
+    # [recheck] failures = "all": every failure and every near-margin ok re-run in float64
+    flag_all = near_margin(s32, out["float32"]["mins"], delta, failures="all")
+    fixed_all = np.where(flag_all, s64, s32)
     w = lambda k: "%.3f (%.3f-%.3f)" % ((k / n,) + wilson(k, n))
     return (f"| {name} | {n} | {w(k32)} | {w(k64)} | {agree.mean():.3f} | {flips} | "
             f"{(np.median(dt) if dt.size else float('nan')):.3g} | {flag.mean():.3f} | {w(kfx)} | "
-            f"{(fixed == s64).mean():.3f} | {int(np.sum((fixed == 0) != (s64 == 0)))} |")
+            f"{(fixed == s64).mean():.3f} | {int(np.sum((fixed == 0) != (s64 == 0)))} | "
+            f"{flag_all.mean():.3f} | {(fixed_all == s64).mean():.3f} |")
 
 
 def chattering(periods=(0.01, 0.001)):
@@ -122,8 +126,8 @@ def main(argv=None) -> int:
     print(f"f32 vs f64 verdicts, first {a.n} scenarios of each spec, near-margin threshold {delta}"
           + (f", duration {a.duration} s" if a.duration else ", full horizons"))
     print("| spec | n | ok f32 (95% CI) | ok f64 | status agree | ok<->fail flips | median abs dt same failure (s) | "
-          "flagged | ok after recheck | agree after | flips after |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "flagged | ok after recheck | agree after | flips after | flagged (failures=all) | agree after (all) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         t0 = time.time()
         spec = RANDOM_FIELDS if name == "random_fields" else name

@@ -35,6 +35,8 @@ def main(argv=None) -> int:
     add_figure_args(ap)
     ap.add_argument("--no-progress", action="store_true", help="no progress line")
     ap.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
+    ap.add_argument("--coordinator-timeout", type=int, default=300, metavar="S",
+                    help="seconds to wait for every process to join the coordinator (default 300)")
     ap.add_argument("--num-processes", type=int, default=None)
     ap.add_argument("--process-id", type=int, default=None)
     ap.add_argument("--export-failures", dest="export_failures", type=int, default=0, metavar="K",
@@ -61,8 +63,15 @@ def main(argv=None) -> int:
     if a.devices:
         jax.config.update("jax_num_cpu_devices", int(a.devices))
     if a.coordinator:
+        if not 1 <= a.coordinator_timeout <= 86400:
+            print(f"ftibvs-sweep: --coordinator-timeout must be in [1, 86400] s, got {a.coordinator_timeout}",
+                  file=sys.stderr)
+            return 2
+        # (past the timeout the runtime aborts the process: this line says what it waited for)
+        print(f"ftibvs-sweep: waiting up to {a.coordinator_timeout} s for {a.num_processes} processes at "
+              f"the coordinator {a.coordinator}", file=sys.stderr, flush=True)
         jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
-                                   process_id=a.process_id)
+                                   process_id=a.process_id, initialization_timeout=a.coordinator_timeout)
     jax.config.update("jax_enable_x64", True)
     from ftibvs_jax.study.files import claim_folder, folder_lock, out_path
 

@@ -378,3 +378,22 @@ def test_animate_archive_shapes_and_codes(tmp_path, capsys, key, value, match):
         assert cli.main(["animate", str(d), "--out", str(tmp_path / "a.gif")]) == 2
         assert str(d / "trajectory.npz") in _one_line(capsys.readouterr().err)
         assert not (tmp_path / "a.gif").exists()
+
+
+def test_coordinator_wait_is_bounded(monkeypatch, tmp_path, capsys):
+    import jax
+    from sweeps.cli import main
+    seen = {}
+
+    def fake(**kw):
+        seen.update(kw)
+        raise SystemExit(7)         # stop before any work
+    monkeypatch.setattr(jax.distributed, "initialize", fake)
+    args = ["case1_calibration", "--out", str(tmp_path / "o"), "--coordinator", "127.0.0.1:1",
+            "--num-processes", "2", "--process-id", "0"]
+    with pytest.raises(SystemExit):
+        main(args + ["--coordinator-timeout", "5"])
+    assert seen["initialization_timeout"] == 5
+    assert "waiting up to 5 s for 2 processes" in capsys.readouterr().err
+    assert main(args + ["--coordinator-timeout", "0"]) == 2
+    assert "--coordinator-timeout must be in [1, 86400] s" in capsys.readouterr().err

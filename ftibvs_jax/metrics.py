@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -95,9 +96,42 @@ def rms_error(ints, n_ok, control_period):
     return jnp.where(span > 0, jnp.sqrt(ise / jnp.where(span > 0, span, 1.0)), jnp.nan)
 
 
+def position(name: str) -> tuple:
+    """(field, index) of a running metric in its stored array: ("mins", i) for a margin
+    minimum (a ``MARGIN_NAMES`` name, bare or as ``min_<margin>``), ("ints", i) for an
+    integral (``INT_KEYS``). The one place that maps a name to a position (KeyError else)."""
+    bare = name[4:] if name.startswith("min_") else name
+    if bare in MARGIN_NAMES:
+        return "mins", MARGIN_NAMES.index(bare)
+    if name in INT_KEYS:
+        return "ints", INT_KEYS.index(name)
+    raise KeyError(f"unknown running metric {name!r}; have {MARGIN_NAMES + INT_KEYS}")
+
+
+def column(values, name: str):
+    """One running metric by name, any leading batch shape, NumPy or JAX as given.
+
+    values: a ``Running`` (``Running.get`` calls this), a mapping with ``"mins"`` and/or
+    ``"ints"`` arrays (a sweep's chunk file, an npz archive, the tuning objective's info),
+    or the stored array itself ([..., 5] ``mins`` or [..., 12] ``ints``). Every reader
+    outside this module goes through here, so no one indexes ``mins`` / ``ints`` by
+    position (tests/test_named_metrics.py)."""
+    field, i = position(name)
+    if isinstance(values, Mapping):
+        arr = values[field]
+    elif hasattr(values, field):
+        arr = getattr(values, field)
+    else:
+        arr = values
+        n = len(MARGIN_NAMES if field == "mins" else INT_KEYS)
+        if np.ndim(arr) < 1 or np.shape(arr)[-1] != n:
+            raise ValueError(f"{name!r} is read from a [..., {n}] {field} array; got shape {np.shape(arr)}")
+    return arr[..., i]
+
+
 def margin(run, name: str):
     """One margin of a Running (``name`` of MARGIN_NAMES), any batch shape."""
-    return run.mins[..., MARGIN_NAMES.index(name)]
+    return column(run, name)
 
 
 def named(run, control_period) -> dict:
@@ -181,9 +215,9 @@ def time_softmin_margins(run, control_period):
     four penalised margins (pen_k = int exp(-margin_k / scale_k) dt over the T_ok s before
     any event), the hard minimum for occlusion (it has no penalty); capped at PENALTY_CAP."""
     T_ok = jnp.maximum(run.n_ok, 1).astype(run.ints.dtype) * control_period
-    pens = jnp.stack([run.ints[..., INT_KEYS.index(k)] for k in PENALTY_NAMES], -1)
+    pens = jnp.stack([column(run, k) for k in PENALTY_NAMES], -1)
     s = -jnp.log(jnp.maximum(pens, 1e-300) / T_ok[..., None])
-    occ = run.mins[..., MARGIN_NAMES.index("occlusion")]
+    occ = column(run, "occlusion")
     occ_n = jnp.where(jnp.isfinite(occ), jnp.where(jnp.isfinite(occ), occ, 0.0) / MARGIN_SCALES[4], PENALTY_CAP)
     return jnp.minimum(jnp.concatenate([s, occ_n[..., None]], -1), PENALTY_CAP)
 

@@ -15,6 +15,7 @@ import pytest
 
 import ftibvs_jax as fj
 from ftibvs_jax import baselines, sim
+from ftibvs_jax import step as fj_step
 
 # Case I: the range check and the freeze do not depend on the obstacle terms, and its
 # program compiles faster than Case II's
@@ -66,7 +67,7 @@ jax.tree_util.register_dataclass(_Spin, data_fields=[], meta_fields=["w"])
 
 
 def test_overflowing_integration_ends_nonfinite_and_keeps_the_last_finite_state(monkeypatch):
-    monkeypatch.setattr(sim, "CONTROL_RANGE", (np.inf, np.inf))
+    monkeypatch.setattr(fj_step, "CONTROL_RANGE", (np.inf, np.inf))   # read where the step uses it
     st, run, rec = jax.jit(lambda s: fj.rollout(s, CFG, _Spin(1e30)))(SC)
     assert sim.STATUS_NAMES[int(st.status)] == "nonfinite"
     assert float(st.event_time) == 0.0

@@ -11,7 +11,7 @@ horizon, then the order p of each column in T_c (least squares of log err on log
     nice -n 10 env PYTHONPATH=. python benchmarks/sampled_vs_continuous.py --cases case2 --duration 2
     nice -n 10 env PYTHONPATH=. python benchmarks/sampled_vs_continuous.py --cases case2 --shipped-dt
 
-Prints a markdown table (docs/design.md section 5 and docs/results.md quote it).
+Prints a markdown table (design §5 and docs/results.md quote it).
 """
 from __future__ import annotations
 

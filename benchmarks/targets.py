@@ -1,6 +1,14 @@
-"""Profile targets for ``../shared/tools/xla_cpu_profile.py`` (run from the repository root):
+"""Profile targets: each is a zero-argument function named as ``MODULE:FUNCTION``, e.g.
 
-    PYTHONPATH=. python ../shared/tools/xla_cpu_profile.py benchmarks.targets:case2_f32
+    python benchmarks/hlo_fusions.py benchmarks.targets:case2_f32
+
+(the fusions of the compiled step, their op counts and vectorisation; tests/test_core_compiled.py
+runs it on ``case2_f32_small``). The per-kernel times quoted in docs/results.md came from a
+separate profiler, not part of this repository, that takes the same ``MODULE:FUNCTION``
+target: with ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`` XLA:CPU traces each thunk
+(fusion, loop, library call), ``jax.profiler`` writes the trace of one warmed-up call as
+Perfetto JSON, and the profiler sums it by kernel name (time and launch count). Any
+profiler that does this reproduces the numbers.
 
 Each returns (jitted function, args): a metrics-only rollout of B = 4096 copies of a shipped
 scenario over 100 control instants (one scan block), vmapped on one device.

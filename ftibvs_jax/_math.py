@@ -91,7 +91,7 @@ def cos_sin(a):
     s = x * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880 + x2 * (-1.0 / 39916800))))))
     for _ in range(4):
         c, s = c * c - s * s, 2.0 * s * c
-    # every rotation factor is read by several RK4 stages: stored once (sim.py rule 2)
+    # every rotation factor is read by several RK4 stages: stored once (step.py rule 2)
     return materialize(c), materialize(s)
 
 
@@ -101,7 +101,7 @@ def rotate(c, s, ca, sa):
 
 
 def materialize(x):
-    """x, unchanged in value and gradient, computed once and stored (XLA:CPU rule 2, sim.py).
+    """x, unchanged in value and gradient, computed once and stored (XLA:CPU rule 2, step.py).
 
     XLA:CPU duplicates a chain of cheap elementwise ops into every consumer kernel and
     stores only the "expensive" ops (divide, exp, log, sqrt, ...). A value shared by many

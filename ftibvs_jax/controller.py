@@ -51,7 +51,7 @@ class FTState:
     h_hat (m), vartheta_hat (1/s), each a scalar.
 
     The four boundaries are separate leaves, not one [4] array: a stack of values that
-    share the obstacle terms compiles to scalar code on XLA:CPU (see sim.py, "XLA:CPU
+    share the obstacle terms compiles to scalar code on XLA:CPU (see step.py, "XLA:CPU
     rules"). ``beta`` is their [4] stack, for the record and for readers.
     """
     beta_mL: Array
@@ -193,10 +193,10 @@ class FTIBVSC:
         Gam1 = -gn.K1[1] * s32n - gn.K2[1] * s12n - q * vh * H1 - xi2
 
         # u = G^{-1} Gamma; det G = 0 only at n = n0 (q = 0), which the events exclude.
-        # (G, Gamma and 1/det are each read by both u0 and u1: materialized, sim.py rule 2)
+        # (G, Gamma and 1/det are each read by both u0 and u1: materialized, step.py rule 2)
         G00, G01, G10, G11, Gam0, Gam1 = map(materialize, (G00, G01, G10, G11, Gam0, Gam1))
         inv_det = materialize(safe_div(1.0, G00 * G11 - G01 * G10))
-        # (materialized: u feeds v_f, omega_f and (37); see sim.py, XLA:CPU rules)
+        # (materialized: u feeds v_f, omega_f and (37); see step.py, XLA:CPU rules)
         u0 = materialize((G11 * Gam0 - G01 * Gam1) * inv_det)
         u1 = materialize((G00 * Gam1 - G10 * Gam0) * inv_det)
         v_f = st.h_hat * u0                                      # (36)

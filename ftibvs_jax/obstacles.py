@@ -48,7 +48,7 @@ class Activation:
 
 
 # Obstacle fields of up to UNROLL_MAX obstacles are evaluated one obstacle at a time on
-# scalars (unrolled: the fastest form on XLA:CPU, sim.py's rule 1); larger ones as [N]
+# scalars (unrolled: the fastest form on XLA:CPU, step.py's rule 1); larger ones as [N]
 # vectors with reductions over the obstacle axis, so that the program, and its compile
 # time, do not grow with N (issue 22; ``benchmarks/bench_obstacles.py``). Both forms
 # compute the same values (tests/test_core_obstacles_vector.py).
@@ -75,7 +75,7 @@ def lidar(xl, yl, xf, yf, cl, sl, obs: Obstacles, segment: bool = False) -> Lida
                                                    xl, yl, xf, yf, cl, sl, ux, uy, inv_L, inv_L2, segment))
     cols = {k: [] for k in ("lam", "d", "r_jf", "left", "lateral", "offset")}
     # One obstacle at a time on scalars, stacked once at the end: every value is then
-    # read at one index only (see the XLA:CPU rule in sim.py), and a consumer's
+    # read at one index only (see the XLA:CPU rule in step.py), and a consumer's
     # ``li.d[j]`` folds to the j-th scalar (slice of a concatenate).
     for j in range(obs.radii.shape[-1]):
         r = _readings(obs.centers[j, 0], obs.centers[j, 1], obs.radii[j], xl, yl, xf, yf, cl, sl,

@@ -24,10 +24,12 @@ from __future__ import annotations
 import numpy as np
 
 from ftibvs_jax import metrics
+from ftibvs_jax.sim import STATUS_NAMES
 
 DELTA = 0.2          # normalised margin (1 = one MARGIN_SCALES unit: 1 px boundary = 0.2)
-# status code -> index of its margin in MARGIN_NAMES (None: no margin measures it)
-_CAUSE_MARGIN = {2: 1, 3: 0, 4: 2, 5: 3, 6: 4}
+# status name -> the margin (MARGIN_NAMES) that measures it; a status not here has none
+_CAUSE_MARGIN = {"fov": "fov", "boundary": "boundary", "collision_leader": "leader",
+                 "collision_obstacle": "obstacle", "occlusion": "occlusion"}
 
 
 def near_margin(status, mins, delta: float = DELTA, failures: str = "ambiguous") -> np.ndarray:
@@ -52,10 +54,11 @@ def near_margin(status, mins, delta: float = DELTA, failures: str = "ambiguous")
     if failures != "ambiguous":
         raise ValueError(f"failures must be 'ambiguous' or 'all', got {failures!r}")
     for i in np.flatnonzero(fail):
-        j = _CAUSE_MARGIN.get(int(st[i]))
-        if j is None:
+        code = int(st[i])
+        cause = _CAUSE_MARGIN.get(STATUS_NAMES[code]) if 0 <= code < len(STATUS_NAMES) else None
+        if cause is None:
             near[i] = True
         else:
-            others = np.delete(m[i], j)
+            others = [metrics.column(m[i], k) for k in metrics.MARGIN_NAMES if k != cause]
             near[i] = bool(np.min(others) < delta)
     return near

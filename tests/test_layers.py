@@ -126,3 +126,23 @@ def test_import_linter_fails_on_a_forbidden_import(tmp_path):
     kin.write_text(kin.read_text() + "\n\ndef _report():\n    from .study import progress  # noqa: F401\n")
     r = _lint(tmp_path)
     assert r.returncode == 1 and "ftibvs_jax.kinematics -> ftibvs_jax.study" in r.stdout, r.stdout[-3000:]
+
+
+def test_every_module_is_on_a_floor_and_the_model_lists_are_equal():
+    """A module missing from the layers contract escapes every rule (import-linter checks
+    only the modules it names): each module of ftibvs_jax is on one floor, and the three
+    contracts that list the model's modules list the same ones (TOML has no variables)."""
+    import tomllib
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    layers = next(c for c in contracts if c["type"] == "layers")["layers"]
+    floors = [[m.strip() for m in layer.split(":")] for layer in layers]
+    placed = [m for floor in floors for m in floor]
+    assert len(placed) == len(set(placed)), "a module is on two floors"
+    top = {name.split(".")[1] for name in modules() if name.startswith("ftibvs_jax.")}
+    missing = sorted(f"ftibvs_jax.{m}" for m in top if f"ftibvs_jax.{m}" not in placed)
+    assert missing == [], f"not on any floor of pyproject.toml's layers contract: {missing}"
+    model = next(f for f in floors if "ftibvs_jax.sim" in f)
+    pure = next(c for c in contracts if c["type"] == "forbidden" and "ftibvs_jax.sim" in c["source_modules"])
+    apart = next(c for c in contracts if c["type"] == "forbidden" and c["source_modules"] == ["ftibvs_jax.study"])
+    assert sorted(pure["source_modules"]) == sorted(apart["forbidden_modules"]) == sorted(
+        m for m in model if m != "ftibvs_jax.study")

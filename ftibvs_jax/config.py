@@ -30,7 +30,13 @@ class SimConfig:
     float, never a bool or a string) and range-checked eagerly; a bad value is a
     ValueError naming ``sim.<field>`` and the allowed range.
 
-    Attributes:
+    The fields fall in three groups, each under its own heading below (and in design §3):
+    the time grid and arithmetic (which instants are simulated, how the loop is integrated
+    between them, in which dtype), the law and loop options (what the controller and the
+    loop around it do), and the outputs (what a rollout keeps and reports). Only the first
+    two change what is simulated; the outputs leave the trajectory as it is.
+
+    Attributes: Time grid and arithmetic
       duration: simulated time T (s), > 0 and a whole number K of control periods (a
         duration such as 10.003 s at T_c = 0.01 s is refused, naming the nearest valid
         ones, instead of being rounded); the rollout has ``n_control`` = K control
@@ -38,29 +44,27 @@ class SimConfig:
       dt: RK4 step of both unicycles (s), >= DT_MIN = 1e-6.
       control_period: T_c (s), a whole multiple of dt, in CONTROL_PERIOD_RANGE
         [1e-4, 1] s (1 Hz to 10 kHz). With ``continuous`` it must equal dt.
+      continuous: integrate the paper's continuous-time closed loop instead of sampling
+        it: the controller and its ODEs (17), (37), (38) are evaluated at every RK4
+        stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
+        step dt (design §5). Needs control_period = dt (events, metrics and the record
+        then run at every RK4 step), delay = 0 and noise = false.
+      dtype: "float64" (reproduction) or "float32" (speed).
+
+    Attributes: Law and loop options
       selection: obstacle selection rule, "window" (default) or "strict" (0 < lambda < 1).
       line0: "line" (the paper's infinite Line 0) or "segment" (distances to the
         leader-follower segment; design §7).
-      dtype: "float64" (reproduction) or "float32" (speed).
-      record_every: keep a record every this many control instants (1 <= . <= K), or 0
-        for a metrics-only rollout.
-      checkpoint: rematerialise each record block in the backward pass
-        (memory ~ T / record_every + record_every instead of ~ T).
       smooth_sig: eps of the optional smoothing of sig(x)^a (finite, >= 0; 0 = exact
         law, design §8).
       select_tau: tau (m) of the surrogate's soft obstacle selection (finite, >= 0;
         0 = the paper's hard argmin; > 0 needs selection = "window"; design §8).
         ``smooth_sig > 0`` or ``select_tau > 0`` is the differentiable surrogate
         (``is_surrogate``); ``exact_law()`` is the same config with both 0.
+      straight_through: with select_tau > 0, the straight-through soft selection: the
+        forward pass is the paper's hard selection, the backward pass the soft one's.
       noise: apply the scenario's sensor-noise standard deviations (needs a key).
       delay: control delay in whole control periods (0 <= . < K).
-      progress: print progress (instants done, rate) to stderr about once a second
-        from inside the scan (for long single runs; host callback per block).
-      continuous: integrate the paper's continuous-time closed loop instead of sampling
-        it: the controller and its ODEs (17), (37), (38) are evaluated at every RK4
-        stage and the plant, beta, h_hat and vartheta_hat advance jointly by RK4 with
-        step dt (design §5). Needs control_period = dt (events, metrics and the record
-        then run at every RK4 step), delay = 0 and noise = false.
       training: the unfrozen training rollout of gradient tuning and falsification
         (design §8): an event is recorded (status, event_time) but
         the scenario keeps integrating; the law is made total (the barrier transform (32)
@@ -68,8 +72,14 @@ class SimConfig:
         camera, the obstacle distances of the T_j terms floored) and the smooth penalties
         see negative margins down to ``sim.TRAIN_PEN_FLOOR`` scales. Only a non-finite
         value stops a scenario. Never used for a reported number; sampled-data loop only.
-      straight_through: with select_tau > 0, the straight-through soft selection: the
-        forward pass is the paper's hard selection, the backward pass the soft one's.
+
+    Attributes: Outputs
+      record_every: keep a record every this many control instants (1 <= . <= K), or 0
+        for a metrics-only rollout.
+      checkpoint: rematerialise each record block in the backward pass
+        (memory ~ T / record_every + record_every instead of ~ T).
+      progress: print progress (instants done, rate) to stderr about once a second
+        from inside the scan (for long single runs; host callback per block).
       event_time: also carry the differentiable time of a margin event (the zero
         crossing of the worst normalised margin inside its control period,
         ``Running.event_frac``); the tuning objective's failure term then has a gradient.

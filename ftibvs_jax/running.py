@@ -14,7 +14,7 @@ from ._types import Array, pytree_dataclass
 from .config import SimConfig
 from .events import BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, FOV, OCCLUSION, OK, TRAIN_PEN_FLOOR
 from .metrics import (INT_KEYS, MARGIN_NAMES as MIN_KEYS, MARGIN_SCALES, PENALTY_CAP, PENALTY_NAMES,
-                      PENALTY_SCALES, column, rms_error)
+                      PENALTY_SCALES, column, named, rms_error, with_units)
 from .params import Scenario
 
 
@@ -56,9 +56,8 @@ class Running:
         """Every metric by name: {name: array [...]} (``metrics.named``; names and units in
         ``metrics.METRICS``), or {name: (array, unit)} with ``units=True``.
         control_period: T_c (s), a scalar or one per scenario [...]."""
-        from . import metrics
-        d = metrics.named(self, control_period)
-        return metrics.with_units(d) if units else d
+        d = named(self, control_period)
+        return with_units(d) if units else d
 
     def get(self, name: str):
         """One running metric by name, any batch shape: a margin minimum (``MARGIN_NAMES``,

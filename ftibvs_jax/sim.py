@@ -7,7 +7,9 @@ instant; the status codes), ``running`` (the running metrics ``Running`` and the
 at an instant), ``step`` (one control instant and the continuous-time RK4 step; its
 docstring holds the discretisation, design §5, and the XLA:CPU rules that shape every
 line of the rollout) and this module (``init_state``, ``rollout``, ``final_instant``).
-Every name of those modules that the rest of the project uses is importable from here.
+Every name of those modules that the rest of the project uses is importable from here
+(bound at import: a test that patches a constant patches the module that reads it, e.g.
+``ftibvs_jax.step.CONTROL_RANGE``).
 """
 from __future__ import annotations
 
@@ -33,8 +35,9 @@ __all__ = [
     "CONTROL_RANGE_CODE", "STATUS_NAMES", "CONTROL_RANGE", "TRAIN_DEPTH_MIN", "TRAIN_PEN_FLOOR",
     "TRAIN_COMMAND_MAX", "MIN_KEYS", "INT_KEYS", "DEFAULT_CONTROLLER", "SimState", "Truth", "Running",
     "init_state", "init_running", "to_running", "accumulate", "controller_rates", "step", "final_instant",
-    "block_size", "rollout", "_sense", "_margins", "_collision", "_event",
+    "block_size", "rollout",
 ]
+# also importable from here, for validation and the tests: _sense, _margins, _collision, _event
 
 DEFAULT_CONTROLLER = FTIBVSC()
 

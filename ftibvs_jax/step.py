@@ -246,7 +246,10 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
 
     rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
            "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
-           "pixel": jnp.stack([tr.m, tr.n]), "error": e, "control": jnp.stack([va, wa]), "status": status,
+           "pixel": jnp.stack([tr.m, tr.n]), "error": e, "status": status,
+           # the controls applied from t_k: 0 from the event on (a collision inside the period, or a
+           # delayed command at the event instant, was not kept)
+           "control": jnp.stack([jnp.where(go, va, 0.0), jnp.where(go, wa, 0.0)]),
            # the scenario's own internal state (a failed one's controller was fed ``ref``)
            **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
            "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}

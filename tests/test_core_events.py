@@ -24,8 +24,9 @@ ONE_OBST = mk(CASE1, obstacles=dict(centers=[[0.0, 40.0]], radii=[0.1]))  # far 
 
 # name -> (scenario, config, controller, nominal scenario of the same shapes)
 CASES = {
-    # the leader reverses past the follower within one 0.5 s control period
-    "behind": (mk(CASE1, robots=dict(leader0=[0, 0.5, 0]), leader=dict(t=[0], v=[-20], omega=[0])),
+    # the leader reverses past the follower within one 0.5 s control period, 1.7 m to its side
+    # (0.5 m drove it through the follower: a collision, seen at the integration steps)
+    "behind": (mk(CASE1, robots=dict(leader0=[0, 1.7, 0]), leader=dict(t=[0], v=[-20], omega=[0])),
                CFG1.replace(control_period=0.5, duration=2.0), None, CASE1),
     # the leader jumps sideways out of the image within one period
     "fov": (mk(CASE1, robots=dict(leader0=[0, 0, np.pi / 2]), leader=dict(t=[0], v=[20], omega=[0])),

@@ -443,7 +443,7 @@ def test_falsify_summary_records_config_seed_and_provenance(tmp_path, monkeypatc
     from falsify import load_config
     smod = importlib.import_module("falsify.search")
 
-    def fake_search(prob, ratio, log=print):
+    def fake_search(prob, ratio, ctrl=None, log=print):
         tr = smod.Trace("gradient")
         tr.add(4.0, 0, 0.5)
         return tr

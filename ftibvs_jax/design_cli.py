@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from .checks import number, short
-from .design import DELTA_DEFAULTS, apply_to_scenario, design_boundary, desired_pixel
+from .design import (DELTA_DEFAULTS, OBSTACLE_GAIN_KEYS, apply_to_scenario, design_boundary, design_obstacles,
+                     desired_pixel)
 from .scenarios import NAMES, dumps, parse, read_toml, scenario_path
 from .study.files import atomic_write, check_out_file
 
@@ -50,6 +51,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--beta0", type=float, nargs=4, metavar=("ML", "MH", "NL", "NH"))
     b.add_argument("--allow-below-collision", action="store_true",
                    help="accept an n_min below the collision bound (as the paper's Sec. V does)")
+    o = d.add_argument_group("obstacle terms (18)-(28): delta_*, kappa_p, k1, k2, line0 (proposed, scaled from Case II)")
+    o.add_argument("--speed", type=float, help="the leader's top speed v_l (m/s; default: the largest |v| of the "
+                   "--from, else the --base scenario's [leader] schedule)")
+    o.add_argument("--control-period", dest="control_period", type=float,
+                   help="controller period T_c (s; default: the --from / --base scenario's, else 0.01)")
+    o.add_argument("--line0", choices=("segment", "line"),
+                   help="Line 0 of a written scenario (default: the --from scenario's, else \"segment\", measured "
+                        "better on random obstacle fields; the paper's scenarios use \"line\")")
+    o.add_argument("--propose", action="store_true",
+                   help="use the proposed delta_*, kappa_p, k1, k2 even where the --from scenario has its own")
     d.add_argument("--out", help="write the [boundary] table (or, with --base, the scenario) to this file")
     d.set_defaults(fn=run)
     return d
@@ -153,16 +164,58 @@ def run(args) -> int:
         obstacles = (centers, radii)
     if leader0 is None or follower0 is None:
         leader0 = follower0 = None
+    # the obstacle terms: a --from file's values are kept (as every other value is); the
+    # rest is proposed for this camera, follower and leader speed (design.design_obstacles)
+    speed, speed_src = args.speed, "--speed"
+    for doc, w in ((src, fw), (base, bw)):
+        if speed is None and doc.get("leader", {}).get("v") is not None:
+            speed = max(abs(x) for x in _nums(doc, w, "leader", "v", (None,)))
+            speed_src = f"the largest [leader] v of {w}"
+    if speed is None:
+        speed, speed_src = 1.0, "Case II's (give --speed)"
+    tc = args.control_period
+    for doc, w in ((src, fw), (base, bw)):
+        if tc is None:
+            tc = _num(doc, w, "sim", "control_period")
+    tc = 0.01 if tc is None else tc
+    line0 = args.line0 or src.get("sim", {}).get("line0") or "segment"
+    prop = design_obstacles(a_m=vals["a_m"], a_n=vals["a_n"], m0=vals["m0"], n0=vals["n0"], m_d=vals["m_d"],
+                            n_d=vals["n_d"], h=vals["h"], r_f=vals["r_f"], speed=speed, control_period=tc,
+                            line0=line0)
+    gains = {k: prop.values[k] for k in OBSTACLE_GAIN_KEYS}
+    kept = []
+    if args.propose:
+        deltas = {}
+    for k in DELTA_DEFAULTS:
+        if k in deltas and deltas[k] != prop.values[k]:
+            kept.append(f"{k} = {deltas[k]:g} kept from {fw} (proposed {prop.values[k]:g})")
+    for k in OBSTACLE_GAIN_KEYS:
+        g = None if args.propose else _num(src, fw, "gains", k)
+        if g is not None:
+            gains[k] = g
+            if g != prop.values[k]:
+                kept.append(f"{k} = {g:g} kept from {fw} (proposed {prop.values[k]:g})")
+    if args.line0 is None and "line0" in src.get("sim", {}) and line0 != "segment":
+        kept.append(f"line0 = \"{line0}\" kept from {fw} (proposed \"segment\" for your own scenarios)")
+    deltas = prop.boundary | deltas
     des = design_boundary(**vals, **box, beta0=args.beta0, allow_below_collision=args.allow_below_collision,
                           leader0=leader0, follower0=follower0, obstacles=obstacles, **deltas)
     print(des.report())
-    text = des.toml()
+    print(f"leader speed v_l = {speed:g} m/s ({speed_src}), control period {tc:g} s")
+    print(prop.report())
+    for k in kept:
+        print(f"  note: {k}")
+    text = des.toml() + ("# and for the scenario's [gains] and [sim] (ftibvs design --base writes them):\n"
+                         + "".join(f"#   {k} = {gains[k]!r}\n" for k in OBSTACLE_GAIN_KEYS)
+                         + f"#   line0 = \"{line0}\"\n")
     if args.base:
         camera = {"a_m": vals["a_m"], "a_n": vals["a_n"], "m0": vals["m0"], "n0": vals["n0"]}
         robots = {"r_l": vals["r_l"], "r_f": vals["r_f"], "h": vals["h"]}
         if leader0 is not None:
             robots |= {"leader0": list(map(float, leader0)), "follower0": list(map(float, follower0))}
         doc = apply_to_scenario(base, des, camera=camera, robots=robots)
+        doc["gains"] = dict(doc.get("gains", {})) | gains
+        doc["sim"] = dict(doc.get("sim", {})) | {"line0": line0}
         if "camera_model" in base:
             doc["camera_model"] = dict(doc["camera"])
         try:

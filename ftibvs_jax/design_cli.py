@@ -67,13 +67,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _scenario_doc(src: str, flag: str) -> dict:
-    """The parsed scenario file of ``flag`` (--from / --base); its [camera], [robots],
-    [boundary] and [obstacles] must be tables."""
+    """The parsed scenario file of ``flag`` (--from / --base); the tables design reads
+    ([camera], [robots], [boundary], [obstacles], [leader], [sim], [gains]) must be tables."""
     p = scenario_path(src) if src in NAMES else Path(src)
     if not p.exists():
         raise ValueError(f"no scenario {src!r}: not a shipped name ({', '.join(NAMES)}) and no such file")
     doc = read_toml(p)
-    for t in ("camera", "robots", "boundary", "obstacles"):
+    for t in ("camera", "robots", "boundary", "obstacles", "leader", "sim", "gains"):
         if t in doc and not isinstance(doc[t], dict):
             raise ValueError(f"{flag} {src}: [{t}] must be a table, got {type(doc[t]).__name__}")
     return doc
@@ -98,7 +98,7 @@ def _nums(doc: dict, where: str, table: str, key: str, shape):
     if isinstance(v, list) and all(isinstance(r, list) and all(is_num(x) for x in r) for r in rows):
         try:
             a = np.asarray(v, np.float64)
-        except ValueError:                    # ragged rows
+        except (ValueError, OverflowError):   # ragged rows; an integer beyond float64
             pass
     if a is None or a.ndim != len(shape) or any(n not in (None, m) for n, m in zip(shape, a.shape)) \
             or not np.isfinite(a).all():

@@ -321,6 +321,10 @@ BAD_TABLES = [
     ('[robots]\nleader0 = "x"\nfollower0 = [0, 0, 0]\n', r"robots.leader0 must be a list of finite numbers of "
                                                      r"shape \[3\]"),
     ("[obstacles]\nradii = [1.0]\ncenters = 5\n", r"obstacles.centers must be a list .* shape \[1, 2\]"),
+    ("[obstacles]\nradii = [1.0]\ncenters = [[1.0, 1" + "0" * 400 + "]]\n",
+     r"obstacles.centers must be a list .* shape \[1, 2\]"),             # an integer beyond float64
+    ("sim = 5\n", r"\[sim\] must be a table, got int"),
+    ('leader = "fast"\n', r"\[leader\] must be a table, got str"),
 ]
 
 

@@ -10,7 +10,8 @@ scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``ro
 (other controllers), ``metrics`` (the names of every number), ``io`` (run files) and
 ``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
 DataFrame; pandas is optional), and ``use_cpu_cores`` (``devices``: ``import ftibvs_jax``
-asks JAX for one CPU device per core, and ``simulate_batch`` splits its batch over them).
+asks JAX for one CPU device per core, and ``simulate_batch`` splits its batch over them),
+and ``grad_check`` (AD against finite differences, per-scenario norms, what to try).
 Matplotlib (``plotting``, ``animate``) is never imported here.
 """
 from ._version import __version__
@@ -29,6 +30,7 @@ from .sim import STATUS_NAMES, Running, SimState, init_state, rollout
 from .validation import check_batch, validate_batch, validate_scenario
 from .api import Result, simulate, simulate_batch, stack
 from .io import to_frame
+from .gradcheck import grad_check
 
 __all__ = [
     "SimConfig", "FTIBVSC", "FTState", "Observation", "Boundary", "Camera", "Gains", "Leader",
@@ -36,5 +38,5 @@ __all__ = [
     "dumps", "load", "read_toml", "unbatched", "STATUS_NAMES", "Running", "SimState", "init_state",
     "rollout", "validate_scenario", "check_batch", "validate_batch", "Result", "simulate",
     "simulate_batch", "stack", "baselines", "io", "metrics", "study", "with_gains", "read_gains", "gain_names",
-    "to_frame", "use_cpu_cores", "cpu_cores",
+    "to_frame", "use_cpu_cores", "cpu_cores", "grad_check",
 ]

@@ -218,6 +218,9 @@ def run(args) -> int:
         doc["sim"] = dict(doc.get("sim", {})) | {"line0": line0}
         if "camera_model" in base:
             doc["camera_model"] = dict(doc["camera"])
+            print("note: [camera_model] (the camera the controller assumes) is written equal to the designed "
+                  "[camera]: a later edit of [camera] alone makes them differ (a calibration error); edit "
+                  "both, or delete [camera_model] to use [camera] for both")
         try:
             sc, cfg, meta = parse(doc)
         except ValueError as exc:

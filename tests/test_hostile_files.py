@@ -401,3 +401,17 @@ def test_coordinator_wait_is_bounded(monkeypatch, tmp_path, capsys):
     assert "waiting up to 5 s for 2 processes" in capsys.readouterr().err
     assert main(args + ["--coordinator-timeout", "0"]) == 2
     assert "--coordinator-timeout must be in [1, 86400] s" in capsys.readouterr().err
+
+
+def test_design_base_says_it_copies_the_camera_into_camera_model(tmp_path, capsys):
+    from ftibvs_jax import cli
+    import tomllib
+    from ftibvs_jax.scenarios import scenario_path
+    out, base = tmp_path / "d.toml", tmp_path / "base.toml"
+    text = scenario_path("case2").read_text()
+    cam = tomllib.loads(text)["camera"]
+    base.write_text(text + "\n[camera_model]\n" + "".join(f"{k} = {v!r}\n" for k, v in cam.items()))
+    # a base with a [camera_model] table: the designed camera goes into both, and is said so
+    assert cli.main(["design", "--from", "case2", "--base", str(base), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "[camera_model] (the camera the controller assumes) is written equal to the designed [camera]" in said

@@ -11,7 +11,9 @@ scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``ro
 ``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
 DataFrame; pandas is optional), and ``use_cpu_cores`` (``devices``: ``import ftibvs_jax``
 asks JAX for one CPU device per core, and ``simulate_batch`` splits its batch over them),
-and ``grad_check`` (AD against finite differences, per-scenario norms, what to try).
+``grad_check`` (AD against finite differences, per-scenario norms, what to try), and the
+path helpers of ``paths`` (leader schedules from waypoints or curvature, obstacles placed
+beside the path).
 Matplotlib (``plotting``, ``animate``) is never imported here.
 """
 from ._version import __version__
@@ -31,6 +33,7 @@ from .validation import check_batch, validate_batch, validate_scenario
 from .api import Result, simulate, simulate_batch, stack
 from .io import to_frame
 from .gradcheck import grad_check
+from .paths import leader_from_curvature, leader_from_waypoints, obstacles_along_path
 
 __all__ = [
     "SimConfig", "FTIBVSC", "FTState", "Observation", "Boundary", "Camera", "Gains", "Leader",
@@ -38,5 +41,6 @@ __all__ = [
     "dumps", "load", "read_toml", "unbatched", "STATUS_NAMES", "Running", "SimState", "init_state",
     "rollout", "validate_scenario", "check_batch", "validate_batch", "Result", "simulate",
     "simulate_batch", "stack", "baselines", "io", "metrics", "study", "with_gains", "read_gains", "gain_names",
-    "to_frame", "use_cpu_cores", "cpu_cores", "grad_check",
+    "to_frame", "use_cpu_cores", "cpu_cores", "grad_check", "leader_from_waypoints", "leader_from_curvature",
+    "obstacles_along_path",
 ]

@@ -17,6 +17,44 @@ CONTROL_PERIOD_RANGE = (1e-4, 1.0)
 DT_MIN = 1e-6
 MAX_STEPS = 2**31 - 1
 
+# Plausibility of the scenario's physical fields (human/robot scales, a px camera): the one
+# table of these ranges (docs/guide.md lists it). A value outside is a ValueError naming the
+# field, its value, its unit and the range (``validation._checks``), unless the field is named
+# in ``SimConfig.implausible`` (TOML ``[sim] implausible = ["leader.v"]``). They catch values
+# in the wrong unit: km/h for m/s, deg/s for rad/s, ms for s, mm or m for px, mm for m.
+# field: (low, high, unit, the likely mistake); a bound applies to every element of the leaf.
+PLAUSIBLE = {
+    "leader.v": (-20.0, 20.0, "m/s", "a speed in km/h? divide by 3.6"),
+    "leader.omega": (-5.0, 5.0, "rad/s", "a turn rate in deg/s? multiply by pi/180"),
+    "leader.t": (0.0, None, "s", "times in ms? divide by 1000 (the bound is max(sim.duration, "
+                                 "LEADER_T_CAP): a run shortened by sim.duration keeps its schedule)"),
+    "robots.r_l": (0.02, 5.0, "m", "a radius in mm or cm?"),
+    "robots.r_f": (0.02, 5.0, "m", "a radius in mm or cm?"),
+    "robots.h": (0.01, 10.0, "m", "a feature height in mm or cm?"),
+    "robots.h_hat0": (0.01, 10.0, "m", "a feature height in mm or cm?"),
+    "obstacles.radii": (0.01, 100.0, "m", "a radius in mm or cm?"),
+    "camera.a_m": (50.0, 20000.0, "px", "a focal length in mm or m? a_m = f / pixel pitch, in px"),
+    "camera.a_n": (50.0, 20000.0, "px", "a focal length in mm or m? a_n = f / pixel pitch, in px"),
+    "camera_model.a_m": (50.0, 20000.0, "px", "a focal length in mm or m? a_m = f / pixel pitch, in px"),
+    "camera_model.a_n": (50.0, 20000.0, "px", "a focal length in mm or m? a_n = f / pixel pitch, in px"),
+    "boundary.m_max": (8.0, 20000.0, "px", "an image size in mm or m? the FOV box (10) is in px"),
+    "boundary.n_max": (8.0, 20000.0, "px", "an image size in mm or m? the FOV box (10) is in px"),
+}
+LEADER_T_CAP = 3600.0   # s: leader.t past max(sim.duration, this) is a schedule in ms
+
+
+def plausible_range(field: str, duration: float) -> tuple:
+    """(low, high, unit, hint) of a ``PLAUSIBLE`` field for a run of ``duration`` s."""
+    lo, hi, unit, hint = PLAUSIBLE[field]
+    if field == "leader.t":
+        hi = max(float(duration), LEADER_T_CAP)
+    return lo, hi, unit, hint
+
+
+def override_hint(field: str) -> str:
+    return (f"if you mean it, name the field in sim.implausible (TOML: [sim] implausible = [\"{field}\"]; "
+            f"API: cfg.replace(implausible=(\"{field}\",)))")
+
 
 def _set(obj, name, value):
     object.__setattr__(obj, name, value)
@@ -84,6 +122,9 @@ class SimConfig:
         crossing of the worst normalised margin inside its control period,
         ``Running.event_frac``); the tuning objective's failure term then has a gradient.
         The rollout itself is unchanged.
+      implausible: names of ``PLAUSIBLE`` fields (e.g. ``["leader.v"]``) whose plausibility
+        range is not checked (a value outside it is otherwise a ValueError naming the
+        field, its unit and the range: a value in the wrong unit). Does not change the rollout.
 
     The horizon is limited by the scan's int32 counters: the instants the scan runs
     (``padded_instants``) times the RK4 substeps must not exceed MAX_STEPS = 2**31 - 1
@@ -107,6 +148,7 @@ class SimConfig:
     training: bool = False
     straight_through: bool = False
     event_time: bool = False
+    implausible: tuple = ()
 
     def __post_init__(self):
         # SimConfig is static (not a pytree), so eager checks here are safe. Values are
@@ -126,6 +168,11 @@ class SimConfig:
         _set(self, "record_every", integer("sim.record_every", self.record_every, lo=0,
                                            what="control instants; 0 = metrics only"))
         _set(self, "delay", integer("sim.delay", self.delay, lo=0, what="control periods"))
+        imp = self.implausible
+        if not isinstance(imp, (list, tuple)) or not all(isinstance(x, str) and x in PLAUSIBLE for x in imp):
+            raise ValueError(f"sim.implausible must be a list of field names from {sorted(PLAUSIBLE)} "
+                             f"(fields whose plausibility range is not checked), got {_short(imp)}")
+        _set(self, "implausible", tuple(sorted(set(imp))))
         for name, allowed in (("selection", SELECTIONS), ("line0", LINE0), ("dtype", DTYPES)):
             v = getattr(self, name)
             if not isinstance(v, str) or v not in allowed:

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .boundary import bounds31
-from .config import SimConfig
+from .config import PLAUSIBLE, SimConfig, override_hint, plausible_range
 from .params import Scenario, check_shapes
 from .sim import DEFAULT_CONTROLLER, _sense, init_state
 
@@ -60,6 +60,16 @@ def _checks(sc: Scenario, cfg: SimConfig):
     for k in ("pixel", "theta_lf", "lidar"):
         a = f(getattr(sc.noise, k))
         add(f"noise.{k} < 0", ~(a >= 0), lambda i, k=k, a=a: f"noise.{k} must be >= 0, got {row(a, i)}")
+    for field in PLAUSIBLE:
+        if field in cfg.implausible:
+            continue
+        t, k = field.split(".")
+        a = f(getattr(getattr(sc, t), k)).reshape(B, -1)
+        lo, hi, unit, hint = plausible_range(field, cfg.duration)
+        add(f"{field} implausible", (a < lo) | (a > hi),
+            lambda i, field=field, a=a, lo=lo, hi=hi, unit=unit, hint=hint: (
+                f"{field} = {row(a, i) if a.shape[1] > 1 else a[i, 0]:} {unit} is outside its plausible range "
+                f"[{lo:g}, {hi:g}] {unit} ({hint}); {override_hint(field)}"))
     lt = f(sc.leader.t)
     add("leader.t", (lt[:, 0] != 0) | (np.diff(lt, axis=1) <= 0).any(axis=1),
         lambda i: f"leader.t must start at 0 and increase strictly, got {row(lt, i)}")

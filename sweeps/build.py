@@ -22,8 +22,8 @@ import numpy as np
 import ftibvs_jax as fj
 from ftibvs_jax.assumption1 import assumption1, leader_path
 
-from .sampling import (MAX_ROWS, SHAPES, apply_vary, broadcast_scenario, build_scenario, check_vary, columns_of,
-                       draw, parse_path, path_key, sample_columns, uniform01)
+from .sampling import (MAX_ROWS, SHAPES, broadcast_scenario, build_scenario, columns_of, draw, path_key,
+                       sample_columns, uniform01, vary_entries)
 from .spec import ACT_KEYS, NOISE_KEYS, SweepSpec, as_dist, control_configs, control_values
 
 @dataclasses.dataclass
@@ -152,12 +152,8 @@ class SweepPlan:
         self.spec = spec
         self.base, self.cfg, _ = spec.load_base()
         sc = self.base
-        self.vary = []
-        for p, t in spec.vary.items():
-            lp = parse_path(p, sc)
-            mode, d, shape = check_vary(lp, t)
-            self.vary.append((lp, mode, d, shape))
-        self.entries = [(lp.text, shape, d) for lp, _, d, shape in self.vary] + _perturbation_entries(spec, sc)
+        self.vary = vary_entries(spec.vary, sc)
+        self.entries = [(e.name, e.shape, e.dist) for e in self.vary] + _perturbation_entries(spec, sc)
         self.configs = control_configs(spec, self.cfg)
         ctl = dict(control_values(spec, self.cfg))
         self._periods = list(ctl["period"]["values"]) if "period" in ctl else [self.cfg.control_period]
@@ -247,8 +243,8 @@ class SweepPlan:
             vals = sample_columns(self.entries, rows, key, only={n for n, _, _ in self.entries} - set(static))
             vals.update({k: v[pending] for k, v in static.items()})
             new = {k: v[pending].copy() for k, v in leaves.items()}
-            for lp, mode, _, _ in self.vary:
-                apply_vary(new[(lp.table, lp.leaf)], lp, mode, vals[lp.text])
+            for e in self.vary:
+                e.apply(new, vals[e.name])
             for k in ACT_KEYS:
                 if f"actuator.{k}" in vals:
                     new[("robots", k)][...] = vals[f"actuator.{k}"]

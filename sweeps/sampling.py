@@ -32,7 +32,26 @@ Modes (optional key ``mode`` of a path's table)
   scalars); the whole leaf (or element) becomes base * x, e.g. a leader speed schedule
   ``leader.v`` scaled as a whole keeps its shape.
 - ``mode = "offset"``: ONE number x per scenario; the leaf becomes base + x.
-The table's column is then the drawn x (named by the path).
+- ``mode = "set"``: ONE number x per scenario; the whole leaf (or element) becomes x (an
+  absolute value, e.g. every segment of ``leader.v`` at the same drawn speed).
+The table's column is then the drawn x (named by the path): for ``set`` (and
+``per_element``) that is the physical value itself, for ``scale`` / ``offset`` the factor
+or the shift.
+
+Coupled variables (a ``[vary.NAME]`` table with ``fields``; NAME is not a path)
+-------------------------------------------------------------------------------
+``[vary.shape] fields = ["leader.v", "leader.omega", "leader.t"], powers = [1, 1, -1],
+dist = "uniform", low = 0.5, high = 2.0``: ONE factor x > 0 per scenario scales every field
+f_k by x^powers[k] (``mode = "scale"``, the only mode of a coupled entry; powers default
+to 1). Here the leader runs x times faster along the same path. The column is NAME (x).
+
+Checks at load
+--------------
+The support of every draw (uniform: [low, high]; normal: mean +- NORMAL_SUPPORT std;
+choice/grid: the values), applied to the base values, must keep a positive-only field
+> 0 and a field of ``ftibvs_jax.config.PLAUSIBLE`` in its plausible range (unless named
+in ``sim.implausible``): ``check_support`` refuses such a distribution at load, naming the
+field, the distribution and the valid range, instead of redrawing its bad draws.
 
 Randomness (STYLE 6): ``key`` is an int seed, a new-style ``jax.random.key`` or raw key
 data (uint32[2]). Each path gets its own key ``fold_in(key, crc32(path))``, so adding or
@@ -63,7 +82,9 @@ SHAPES = fj.SCENARIO_SHAPES
 DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
          "choice": ("values",), "grid": ("values",)}
 _OPTIONAL = {"choice": ("weights",)}
-MODES = ("per_element", "scale", "offset")
+MODES = ("per_element", "scale", "offset", "set")
+NORMAL_SUPPORT = 5.0   # a normal's draws are checked at load over mean +- 5 std
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _PATH_RE = re.compile(r"^([a-z_]+)\.([A-Za-z0-9_]+)(?:\[([0-9, ]+)\])?$")
 
 
@@ -288,6 +309,114 @@ def check_vary(lp: "LeafPath", table: Any) -> tuple[str, dict, tuple]:
     return mode, check_dist(lp.text, t, shape), shape
 
 
+def support(d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(lowest, highest) draw of the checked distribution ``d`` (a normal: mean -+ 5 std)."""
+    if d["dist"] == "uniform":
+        return d["low"], d["high"]
+    if d["dist"] == "normal":
+        return d["mean"] - NORMAL_SUPPORT * d["std"], d["mean"] + NORMAL_SUPPORT * d["std"]
+    return d["values"].min(axis=0), d["values"].max(axis=0)
+
+
+def describe(d: dict, mode: str) -> str:
+    kv = {k: (np.asarray(v).tolist() if np.size(v) > 1 else float(np.asarray(v).ravel()[0]))
+          for k, v in d.items() if k != "dist"}
+    return f"dist = {d['dist']!r}, mode = {mode!r}, " + ", ".join(f"{k} = {checks.short(v, 40)}" for k, v in kv.items())
+
+
+@dataclasses.dataclass(frozen=True)
+class VaryEntry:
+    """One ``[vary]`` entry: its column ``name`` (the path, or a coupled entry's NAME), the
+    leaves it writes ((LeafPath, power), ...), its mode, checked distribution and draw shape."""
+    name: str
+    targets: tuple
+    mode: str
+    dist: dict
+    shape: tuple
+
+    def apply(self, leaves: dict, v: np.ndarray) -> None:
+        """Write the draws ``v`` [R, *shape] into ``leaves`` {(table, leaf): [R, ...]} in place."""
+        for lp, p in self.targets:
+            apply_vary(leaves[(lp.table, lp.leaf)], lp, self.mode, v if p == 1 else v ** p)
+
+
+def _coupled(name: str, t: dict, base) -> VaryEntry:
+    if not _NAME_RE.match(name):
+        raise ValueError(f"vary key {name!r}: a coupled entry (a table with 'fields') is named by a plain "
+                         f"identifier (letters, digits, _), not a path; e.g. [vary.shape]")
+    fields = t["fields"]
+    if not isinstance(fields, list) or not fields or not all(isinstance(x, str) for x in fields):
+        raise ValueError(f"vary.{name}.fields must be a non-empty list of paths 'table.leaf' or "
+                         f"'table.leaf[i]', got {checks.short(fields)}")
+    lps = [parse_path(x, base, where=f"vary.{name}.fields") for x in fields]
+    if len({lp.text for lp in lps}) != len(lps):
+        raise ValueError(f"vary.{name}.fields names a path twice: {fields}")
+    powers = checks.numbers(f"vary.{name}.powers", t.get("powers", [1.0] * len(fields)), n=len(fields),
+                            unit="exponent of the factor per field")
+    mode = checks.choice(f"vary.{name}.mode", t.get("mode", "scale"), ("scale",))
+    d = check_dist(name, {k: v for k, v in t.items() if k not in ("fields", "powers", "mode")}, ())
+    lo, hi = support(d)
+    if not np.all(lo > 0):
+        raise ValueError(f"vary.{name}: a coupled factor x scales fields by x^power and must be > 0 "
+                         f"(allowed range (0, inf)); {describe(d, mode)} draws down to {float(np.min(lo)):g}")
+    return VaryEntry(name, tuple(zip(lps, powers)), mode, d, ())
+
+
+def vary_entries(vary: Any, base) -> list[VaryEntry]:
+    """The checked ``[vary]`` entries of a spec against ``base`` (paths and coupled entries);
+    ValueError naming the key for a bad one or two entries covering the same element."""
+    if not isinstance(vary, dict):
+        raise ValueError(f"vary must be a table {{path: distribution}}, got {type(vary).__name__}")
+    out = []
+    for p, t in vary.items():
+        if isinstance(t, dict) and "fields" in t:
+            out.append(_coupled(p, t, base))
+        else:
+            lp = parse_path(p, base)
+            mode, d, shape = check_vary(lp, t)
+            out.append(VaryEntry(lp.text, ((lp, 1.0),), mode, d, shape))
+    covered: dict = {}
+    for e in out:
+        for lp, _ in e.targets:
+            for el in lp.elements():
+                other = covered.setdefault((lp.table, lp.leaf, el), e.name)
+                if other != e.name:
+                    raise ValueError(f"vary keys {other!r} and {e.name!r} both set element {list(el)} "
+                                     f"of {lp.table}.{lp.leaf}")
+    return out
+
+
+def check_support(entries: list, base, cfg) -> None:
+    """Refuse, at load, a ``[vary]`` entry whose draws (``support``) would put a positive-only
+    field at <= 0 or a ``PLAUSIBLE`` field outside its range (not in ``cfg.implausible``)."""
+    from ftibvs_jax.config import PLAUSIBLE, override_hint, plausible_range
+    from ftibvs_jax.validation import _POSITIVE
+    for e in entries:
+        lo, hi = support(e.dist)
+        for lp, p in e.targets:
+            sel = lp.index if lp.index is not None else ()
+            b = _leaf_get(base, lp.table, lp.leaf)[sel]
+            if e.mode == "scale":
+                c = [b * np.power(lo, p), b * np.power(hi, p)]
+            elif e.mode == "offset":
+                c = [b + lo, b + hi]
+            else:
+                c = [np.broadcast_to(lo, np.shape(b)), np.broadcast_to(hi, np.shape(b))]
+            mn, mx = float(np.min(np.minimum(*c))), float(np.max(np.maximum(*c)))
+            field = f"{lp.table}.{lp.leaf}"
+            where = f"vary.{e.name}" + (f" (field {lp.text})" if e.name != lp.text else "")
+            if (lp.table, lp.leaf) in _POSITIVE and not mn > 0:
+                raise ValueError(f"{where}: {describe(e.dist, e.mode)} would draw {field} down to {mn:g}, but "
+                                 f"{field} must be > 0 (allowed range (0, inf)): such draws are invalid scenarios; "
+                                 f"refused at load (narrow the distribution)")
+            if field in PLAUSIBLE and field not in cfg.implausible:
+                flo, fhi, unit, hint = plausible_range(field, cfg.duration)
+                if mn < flo or mx > fhi:
+                    raise ValueError(f"{where}: {describe(e.dist, e.mode)} would draw {field} in [{mn:g}, {mx:g}] "
+                                     f"{unit}, outside its plausible range [{flo:g}, {fhi:g}] {unit} ({hint}); "
+                                     f"narrow the distribution, or {override_hint(field)}")
+
+
 def apply_vary(arr: np.ndarray, lp: "LeafPath", mode: str, v: np.ndarray) -> None:
     """Write the draws ``v`` [R, *shape] of ``lp`` into the leaf ``arr`` [R, *leaf_shape]
     in place (set, scale or offset the base values)."""
@@ -380,21 +509,13 @@ def sample_vary(base: fj.Scenario, vary: dict, n, key) -> tuple[fj.Scenario, dic
     if not isinstance(vary, dict):
         raise ValueError(f"vary must be a table {{path: distribution}}, got {type(vary).__name__}")
     leaves = broadcast_scenario(base, R)
-    parsed = [(parse_path(p, base), t) for p, t in vary.items()]
-    covered: dict = {}
-    for lp, _ in parsed:
-        for e in lp.elements():
-            other = covered.setdefault((lp.table, lp.leaf, e), lp.text)
-            if other != lp.text:
-                raise ValueError(f"vary keys {other!r} and {lp.text!r} both set element {list(e)} "
-                                 f"of {lp.table}.{lp.leaf}")
-    dists = [(lp,) + check_vary(lp, t) for lp, t in parsed]
-    values = sample_columns([(lp.text, shape, d) for lp, _, d, shape in dists], rows, key)
+    entries = vary_entries(vary, base)
+    values = sample_columns([(e.name, e.shape, e.dist) for e in entries], rows, key)
     table = {}
-    for lp, mode, _, shape in dists:
-        v = values[lp.text]
-        apply_vary(leaves[(lp.table, lp.leaf)], lp, mode, v)
+    for e in entries:
+        v = values[e.name]
+        e.apply(leaves, v)
         flat = v.reshape(R, -1)
-        for j, col in enumerate(columns_of(lp.text, shape)):
+        for j, col in enumerate(columns_of(e.name, e.shape)):
             table[col] = np.ascontiguousarray(flat[:, j])
     return build_scenario(leaves), table

@@ -22,7 +22,7 @@ from ftibvs_jax.config import CONTROL_PERIOD_RANGE
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
-from .sampling import SAMPLER_VERSION, check_dist, check_vary, parse_path
+from .sampling import SAMPLER_VERSION, check_dist, check_support, vary_entries
 
 TOP_KEYS = {
     "name": "sweep name (str)",
@@ -39,7 +39,8 @@ TOP_KEYS = {
     "controller": "name = a shipped controller (ftibvs_jax.baselines: ftibvsc, no_adaptation, no_observer, "
                   "no_obstacles, linear, ibvs), or FTIBVSC options (freeze_h, no_observer, no_obstacles, linear)",
     "controllers": "list of controller names compared by sweeps.compare_controllers (one sub-sweep each)",
-    "vary": "{path: distribution} over scenario leaves",
+    "vary": "{path: distribution (mode per_element, scale, offset or set)} over scenario leaves, or "
+            "{NAME: {fields = [paths], powers = [...], distribution}} coupled scale factors (sweeps/sampling.py)",
     "calibration": "camera calibration error: focal, a_m, a_n (relative), m0, n0 (px), target",
     "noise": "sensor noise std devs: pixel (px), theta_lf (rad), lidar (m)",
     "control": "control period (s) and delay (whole periods): static, one compile per group",
@@ -239,15 +240,7 @@ def _parse_spec(d: dict, source) -> SweepSpec:
     spec.make_controller()
     if "record_every" in spec.sim and spec.sim["record_every"] != 0:
         raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
-    for p, t in spec.vary.items():
-        check_vary(parse_path(p, sc), t)
-    seen = {}
-    for p in spec.vary:
-        for e in parse_path(p, sc).elements():
-            lp = parse_path(p, sc)
-            if seen.setdefault((lp.table, lp.leaf, e), p) != p:
-                raise ValueError(f"vary keys {seen[(lp.table, lp.leaf, e)]!r} and {p!r} both set element "
-                                 f"{list(e)} of {lp.table}.{lp.leaf}")
+    check_support(vary_entries(spec.vary, sc), sc, cfg)   # bad draws refused here, not redrawn
     if spec.calibration is not None:
         check_keys("[calibration]", spec.calibration, CAL_KEYS)
         checks.choice("calibration.target", spec.calibration.get("target", "model"), ("model", "plant"))

@@ -207,6 +207,9 @@ def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=No
     data uint32[2] (None = zeros).
     Shapes, types and ``cfg`` are always checked; ``validate=False`` skips only the
     value checks: those of ``validate_scenario`` (ranges, Assumption 3) and Assumption 1.
+    The plausible ranges of ``config.PLAUSIBLE`` (a value in the wrong unit) are part of
+    them; ``cfg.replace(implausible=("leader.v", ...))`` (TOML ``[sim] implausible``) exempts
+    the fields named.
     assumption1: what to do when the leader's path over the run passes within r_l of an
     obstacle, or between two obstacles closer than 2 r_f (Assumption 1,
     ``ftibvs_jax.assumption1.check``): "refuse" (ValueError naming the obstacle and the

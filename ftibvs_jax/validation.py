@@ -2,7 +2,9 @@
 
 ``check_batch`` gives every scenario of a batch its first failing check ("" = valid);
 ``validate_scenario`` raises that check's message (naming the field and the allowed
-range) for one scenario. Both run before any rollout is compiled.
+range) for one scenario. Both run before any rollout is compiled. They include the
+plausible ranges of ``config.PLAUSIBLE`` (reason ``"<field> implausible"``), skipped for the
+fields named in ``cfg.implausible``.
 """
 from __future__ import annotations
 

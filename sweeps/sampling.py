@@ -318,10 +318,11 @@ def support(d: dict) -> tuple[np.ndarray, np.ndarray]:
     return d["values"].min(axis=0), d["values"].max(axis=0)
 
 
-def describe(d: dict, mode: str) -> str:
+def describe(d: dict, mode: str | None = None) -> str:
+    """The distribution as the spec wrote it: "dist = 'uniform', mode = 'scale', low = 0.5, ..."."""
     kv = {k: (np.asarray(v).tolist() if np.size(v) > 1 else float(np.asarray(v).ravel()[0]))
           for k, v in d.items() if k != "dist"}
-    return f"dist = {d['dist']!r}, mode = {mode!r}, " + ", ".join(f"{k} = {checks.short(v, 40)}" for k, v in kv.items())
+    return f"dist = {d['dist']!r}, " + (f"mode = {mode!r}, " if mode else "") + ", ".join(f"{k} = {checks.short(v, 40)}" for k, v in kv.items())
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ from ftibvs_jax.config import CONTROL_PERIOD_RANGE
 from ftibvs_jax.study import check_keys, read_config, resolve_path
 from ftibvs_jax.study.files import to_jsonable
 
-from .sampling import SAMPLER_VERSION, check_dist, check_support, vary_entries
+from .sampling import SAMPLER_VERSION, check_dist, check_support, describe, support, vary_entries
 
 TOP_KEYS = {
     "name": "sweep name (str)",
@@ -82,6 +82,21 @@ COUNTS = {"n": (1, 2 ** 32, "scenarios"), "chunk_size": (1, 2 ** 32, "scenarios 
           "max_attempts": (1, 10_000, "resampling rounds")}
 CONTROLLER_OPTS = ("freeze_h", "no_observer", "no_obstacles", "linear")
 MAX_FIELD_COUNT = 10_000   # obstacles of a random field (a sanity bound, not a memory estimate)
+
+
+def draws_within(where: str, d: dict, lo=None, hi=None, unit: str = "", open_lo: bool = False, why: str = ""):
+    """Refuse at load a distribution ``d`` whose draws (``sampling.support``) leave
+    [lo, hi] ((lo, hi] where ``open_lo``): ValueError naming ``where``, the distribution and
+    the valid range (such draws are never redrawn quietly)."""
+    a, b = support(d)
+    mn, mx = float(np.min(a)), float(np.max(b))
+    if (lo is not None and (mn <= lo if open_lo else mn < lo)) or (hi is not None and mx > hi):
+        rng = f"{'(' if open_lo else '['}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}" \
+              f"{')' if hi is None else ']'}"
+        raise ValueError(f"{where}: {describe(d)} would draw values in [{mn:g}, {mx:g}] {unit}, outside "
+                         f"the valid range {rng} {unit}{f' ({why})' if why else ''}; refused at load (narrow the "
+                         f"distribution)")
+    return d
 
 
 def as_dist(where: str, v, shape=(), list_is="grid") -> dict:
@@ -246,17 +261,21 @@ def _parse_spec(d: dict, source) -> SweepSpec:
         checks.choice("calibration.target", spec.calibration.get("target", "model"), ("model", "plant"))
         for k, v in spec.calibration.items():
             if k != "target":
-                as_dist(f"calibration.{k}", v, list_is="choice")
+                dd = as_dist(f"calibration.{k}", v, list_is="choice")
+                if k in ("focal", "a_m", "a_n"):
+                    draws_within(f"calibration.{k}", dd, -1.0, None, "relative error", open_lo=True,
+                                 why="a_m, a_n become a * (1 + error), which must stay > 0")
     if spec.noise is not None:
         check_keys("[noise]", spec.noise, NOISE_KEYS)
         for k, v in spec.noise.items():
             dd = as_dist(f"noise.{k}", v, list_is="choice")
-            if dd["dist"] in ("choice", "grid") and np.any(dd["values"] < 0):
-                raise ValueError(f"noise.{k} must be >= 0 (a standard deviation), got {v!r}")
+            draws_within(f"noise.{k}", dd, 0.0, None, {"pixel": "px", "theta_lf": "rad", "lidar": "m"}[k],
+                         why="a standard deviation")
     if spec.actuator is not None:
         check_keys("[actuator]", spec.actuator, ACT_KEYS)
         for k, v in spec.actuator.items():
-            as_dist(f"actuator.{k}", v, list_is="choice")
+            draws_within(f"actuator.{k}", as_dist(f"actuator.{k}", v, list_is="choice"), 0.0, None,
+                         {"v_max": "m/s", "omega_max": "rad/s"}[k], open_lo=True, why="an actuator limit")
     if spec.control is not None:
         check_keys("[control]", spec.control, CONTROL_KEYS)
         for k, v in spec.control.items():
@@ -290,7 +309,12 @@ def _check_field(f: dict, cfg):
     if checks.integer("obstacle_field.count", f["count"], lo=1, what="obstacles") > MAX_FIELD_COUNT:
         raise ValueError(f"obstacle_field.count = {checks.short(f['count'])} obstacles: at most {MAX_FIELD_COUNT} "
                          f"(each one is checked at every step of every scenario)")
-    as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice")
+    from ftibvs_jax.config import PLAUSIBLE, override_hint
+    lo, hi = PLAUSIBLE["obstacles.radii"][:2]
+    if "obstacles.radii" in cfg.implausible:
+        lo, hi = 0.0, None
+    draws_within("obstacle_field.radius", as_dist("obstacle_field.radius", f.get("radius", 1.0), list_is="choice"),
+                 lo, hi, "m", open_lo=lo == 0.0, why=f"the plausible range of obstacles.radii; {override_hint('obstacles.radii')}")
     checks.choice("obstacle_field.placement", f.get("placement", "path"), ("path", "box"))
     checks.choice("obstacle_field.mode", f.get("mode", "replace"), ("replace", "add"))
     if f.get("placement", "path") == "box":

@@ -288,6 +288,9 @@ def test_hostile_scenario_files_are_valueerrors(tmp_path_factory, text):
     # it loaded: then the document was well typed (nothing was coerced on the way)
     d = tomllib.loads(text)
     for k, v in d.get("sim", {}).items():
+        if k == "implausible":        # a TOML list of field names, held as a sorted tuple (hashable)
+            assert type(v) is list and cfg.implausible == tuple(sorted(set(v))), (k, v)
+            continue
         assert type(v) is type(getattr(fj.SimConfig(), k)) or (type(v) is int and k in (
             "duration", "dt", "control_period", "smooth_sig", "select_tau")), (k, v)
         assert getattr(cfg, k) == v

@@ -150,3 +150,19 @@ def test_set_mode_gives_one_absolute_value_recorded_as_the_physical_column():
     assert [e.name for e in SweepPlan(spec).vary] == ["leader.v"]
     with pytest.raises(ValueError, match=r"vary\.leader\.v\.mode must be one of .*'set'"):
         sweeps.load_spec(_spec({"leader.v": {**vary["leader.v"], "mode": "absolute"}}, base="case2"))
+
+
+@pytest.mark.parametrize("extra, match", [
+    ({"noise": {"pixel": {"dist": "uniform", "low": -1.0, "high": 1.0}}},
+     r"noise\.pixel: dist = 'uniform', low = -1\.0, high = 1\.0 would draw values in \[-1, 1\] px, outside the "
+     r"valid range \[0, inf\) px"),
+    ({"actuator": {"v_max": {"dist": "normal", "mean": 1.0, "std": 0.5}}},
+     r"actuator\.v_max: .* outside the valid range \(0, inf\) m/s"),
+    ({"calibration": {"focal": {"dist": "uniform", "low": -1.5, "high": 0.1}}},
+     r"calibration\.focal: .* outside the valid range \(-1, inf\) relative error"),
+    ({"obstacle_field": {"count": 2, "radius": {"dist": "uniform", "low": 100.0, "high": 900.0}}},
+     r"obstacle_field\.radius: .* outside the valid range \[0\.01, 100\] m .*implausible"),
+])
+def test_perturbation_draws_that_would_be_invalid_are_refused_at_load(extra, match):
+    with pytest.raises(ValueError, match=match):
+        sweeps.load_spec({"name": "t", "base": "case1", "n": 8, "sim": {"duration": 1.0}, **extra})

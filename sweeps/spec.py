@@ -91,11 +91,12 @@ def draws_within(where: str, d: dict, lo=None, hi=None, unit: str = "", open_lo:
     a, b = support(d)
     mn, mx = float(np.min(a)), float(np.max(b))
     if (lo is not None and (mn <= lo if open_lo else mn < lo)) or (hi is not None and mx > hi):
-        rng = f"{'(' if open_lo else '['}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}" \
-              f"{')' if hi is None else ']'}"
-        raise ValueError(f"{where}: {describe(d)} would draw values in [{mn:g}, {mx:g}] {unit}, outside "
-                         f"the valid range {rng} {unit}{f' ({why})' if why else ''}; refused at load (narrow the "
-                         f"distribution)")
+        if hi is None:
+            rng = f"{'>' if open_lo else '>='} {lo:g}"
+        else:
+            rng = f"in {'(' if open_lo else '['}{lo:g}, {hi:g}]"
+        raise ValueError(f"{where} must be {rng} {unit}{f' ({why})' if why else ''}, but {describe(d)} would draw "
+                         f"values in [{mn:g}, {mx:g}] {unit}; refused at load (narrow the distribution)")
     return d
 
 

@@ -154,14 +154,14 @@ def test_set_mode_gives_one_absolute_value_recorded_as_the_physical_column():
 
 @pytest.mark.parametrize("extra, match", [
     ({"noise": {"pixel": {"dist": "uniform", "low": -1.0, "high": 1.0}}},
-     r"noise\.pixel: dist = 'uniform', low = -1\.0, high = 1\.0 would draw values in \[-1, 1\] px, outside the "
-     r"valid range \[0, inf\) px"),
+     r"noise\.pixel must be >= 0 px \(a standard deviation\), but dist = 'uniform', low = -1\.0, high = 1\.0 "
+     r"would draw values in \[-1, 1\] px"),
     ({"actuator": {"v_max": {"dist": "normal", "mean": 1.0, "std": 0.5}}},
-     r"actuator\.v_max: .* outside the valid range \(0, inf\) m/s"),
+     r"actuator\.v_max must be > 0 m/s .*mean = 1\.0, std = 0\.5 would draw values in \[-1\.5, 3\.5\] m/s"),
     ({"calibration": {"focal": {"dist": "uniform", "low": -1.5, "high": 0.1}}},
-     r"calibration\.focal: .* outside the valid range \(-1, inf\) relative error"),
+     r"calibration\.focal must be > -1 relative error .* would draw values in \[-1\.5, 0\.1\]"),
     ({"obstacle_field": {"count": 2, "radius": {"dist": "uniform", "low": 100.0, "high": 900.0}}},
-     r"obstacle_field\.radius: .* outside the valid range \[0\.01, 100\] m .*implausible"),
+     r"obstacle_field\.radius must be in \[0\.01, 100\] m \(.*implausible.*would draw values in \[100, 900\] m"),
 ])
 def test_perturbation_draws_that_would_be_invalid_are_refused_at_load(extra, match):
     with pytest.raises(ValueError, match=match):

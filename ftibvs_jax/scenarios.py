@@ -135,6 +135,8 @@ def dumps(sc: Scenario, cfg: SimConfig | None = None, meta: dict | None = None) 
     if cfg is not None:
         lines.append("\n[sim]")
         for k in SimConfig.__dataclass_fields__:
+            if k == "implausible" and not cfg.implausible:
+                continue        # the default: not written, so that files and sweep hashes stay as they were
             lines.append(f"{k} = {_fmt(getattr(cfg, k))}")
     for table, vals in scenario_to_dict(sc).items():
         lines.append(f"\n[{table}]")

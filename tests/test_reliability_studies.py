@@ -95,7 +95,7 @@ def test_whole_leaf_scale_and_offset_modes():
     # the default is per element: independent draws
     b2, t2 = sample_vary(sc, {"leader.v": {"dist": "uniform", "low": 0.5, "high": 1.5}}, 6, 1)
     assert len(t2) == v0.size and not np.allclose(b2.leader.v / v0, (b2.leader.v / v0)[:, :1])
-    with pytest.raises(ValueError, match=r"vary.leader.v.mode must be one of \['per_element', 'scale', 'offset'\]"):
+    with pytest.raises(ValueError, match=r"vary.leader.v.mode must be one of \['per_element', 'scale', 'offset', 'set'\]"):
         sample_vary(sc, {"leader.v": {"dist": "uniform", "low": 0, "high": 1, "mode": "whole"}}, 2, 0)
     with pytest.raises(ValueError, match="does not broadcast"):   # scale draws ONE number: scalar parameters
         sample_vary(sc, {"leader.v": {"dist": "uniform", "low": [0, 0, 0, 0], "high": 1, "mode": "scale"}}, 2, 0)

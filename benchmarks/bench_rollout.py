@@ -52,9 +52,9 @@ def _contenders(B, dtype, scale, numpy_, numba_, alldev):
         import ftibvs_jax as fj
         sc, cfg, _ = fj.load("case2")
         cfg = cfg.replace(duration=K * cfg.control_period, record_every=0, dtype=dtype)
-        batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, dtype), (B,) + np.shape(x)).copy(), sc)
+        api_batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, dtype), (B,) + np.shape(x)).copy(), sc)
         for tag, val in (("api case2", True), ("api-noval case2", False)):
-            run = lambda val=val: fj.simulate_batch(batch, cfg, validate=val)
+            run = lambda val=val, b=api_batch, c=cfg: fj.simulate_batch(b, c, validate=val)
             run()
             out[tag] = (run, K)
     if numba_:

@@ -3,6 +3,7 @@ column, ``status`` a categorical with its code, NaN rather than None) and the pr
 (no rate nor ETA of the compile)."""
 import io
 import json
+import os
 
 import numpy as np
 import pytest
@@ -110,3 +111,40 @@ def test_ctrl_c_during_start_up_exits_130_in_one_line(tmp_path):
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert err.splitlines()[1:] == [f"ftibvs-sweep: interrupted during start-up (nothing was run); rerun with: "
                                     f"ftibvs-sweep quick --out {tmp_path / 's'}"], err
+
+
+CHILD_COMPILE = r"""
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import ftibvs_jax as fj
+from ftibvs_jax.study.cli import run_main
+
+def body():
+    sc, cfg, _ = fj.load("case2")
+    cost = lambda K1: fj.rollout(sc.replace(gains=sc.gains.replace(K1=K1)),
+                                 cfg.replace(duration=0.5, record_every=0))[1].get("ise_m")
+    lo = jax.jit(jax.grad(cost)).lower(sc.gains.K1)      # traced; compiling takes seconds
+    print("compiling", file=sys.stderr, flush=True)
+    lo.compile()
+    print("compiled", file=sys.stderr, flush=True)
+
+sys.exit(run_main("demo", body))
+"""
+
+
+def test_ctrl_c_during_compilation_exits_at_once():
+    # XLA compiles in C++ with the GIL released: no Python bytecode runs to call a
+    # Python-level handler, so before the wakeup-fd watcher the Ctrl-C waited for the compile.
+    import signal
+    import subprocess
+    import sys
+    env = dict(os.environ, XLA_FLAGS="")       # the default (slow) compiler: seconds to compile
+    p = subprocess.Popen([sys.executable, "-c", CHILD_COMPILE], stderr=subprocess.PIPE, text=True, env=env)
+    for line in p.stderr:                       # wait for the event, not for a time
+        if line.startswith("compiling"):
+            p.send_signal(signal.SIGINT)
+            break
+    rest = p.stderr.read()
+    assert p.wait(timeout=300) == 130
+    assert "compiled" not in rest and "demo: interrupted" in rest and "Traceback" not in rest

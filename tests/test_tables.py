@@ -134,8 +134,9 @@ sys.exit(run_main("demo", body))
 
 
 def test_ctrl_c_during_compilation_exits_at_once():
-    # XLA compiles in C++ with the GIL released: no Python bytecode runs to call a
-    # Python-level handler, so before the wakeup-fd watcher the Ctrl-C waited for the compile.
+    # run_main's SIGINT handler ends a console run (os._exit(130)) while XLA compiles: the
+    # compile does not hold the handler off until it ends (measured: 0.03 s after the signal,
+    # against ~10 s of compiling)
     import signal
     import subprocess
     import sys

@@ -16,9 +16,7 @@ resumes the run (or reruns it, for a command that does not resume), and exit cod
 process's own command line) the process then ends at once with ``os._exit``: a Ctrl-C
 interrupts only the wait for a result, XLA goes on computing in its own threads, and the
 interpreter's normal exit under a running computation crashes (SIGSEGV instead of 130,
-seen on ``ftibvs simulate case2`` and ``ftibvs-sweep`` interrupted mid-run). A thread woken
-by the signal itself (``_watch_sigint``) does the same while XLA compiles, when the main
-thread runs no Python code to call the handler. Every result
+seen on ``ftibvs simulate case2`` and ``ftibvs-sweep`` interrupted mid-run). Every result
 file is written atomically, so nothing half-written is left behind.
 """
 from __future__ import annotations
@@ -90,10 +88,9 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
     # A console run leaves from the SIGINT handler itself: the default handler's
     # KeyboardInterrupt can be raised inside a callback that swallows it (seen: "Exception
     # ignored in: <function _xla_gc_callback>", then the run went on to exit 0).
-    old = wake = None
+    old = None
     if argv is None and threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGINT, lambda *_: interrupted())
-        wake = _watch_sigint(interrupted)
     try:
         rc = body()
         return 0 if rc is None else int(rc)
@@ -105,26 +102,3 @@ def run_main(prog: str, body, argv=None, resumable: bool = True, errors=(ValueEr
     finally:
         if old is not None:
             signal.signal(signal.SIGINT, old)
-        if wake is not None:
-            signal.set_wakeup_fd(wake)
-
-
-def _watch_sigint(on_sigint) -> int:
-    """Call ``on_sigint`` from a thread as soon as SIGINT arrives, even while the main thread
-    is inside a long C++ call (XLA compiling a program releases the GIL but runs no Python
-    bytecode, so a Python-level handler would wait for the compile to end). The C-level
-    handler writes the signal's number to a pipe (``signal.set_wakeup_fd``) that the thread
-    reads. Returns the previous wakeup fd (to restore)."""
-    r, w = os.pipe()
-    os.set_blocking(w, False)
-    prev = signal.set_wakeup_fd(w)
-
-    def watch():
-        while True:
-            b = os.read(r, 1)
-            if not b:
-                return
-            if b[0] == signal.SIGINT:
-                on_sigint()
-    threading.Thread(target=watch, daemon=True, name="ftibvs-sigint").start()
-    return prev

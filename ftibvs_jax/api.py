@@ -4,6 +4,8 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import math
+import os
 import warnings
 from typing import Any
 
@@ -109,6 +111,35 @@ def _to_result(out, cfg=None) -> Result:
 def _with_final(res: Result, sc, cfg) -> Result:
     res.final_instant = {k: np.asarray(v) for k, v in final_instant(res.final, sc, cfg).items()}
     return res
+
+
+# values a recorded instant holds (t, leader 3, follower 3, pixel 2, error 2, beta 4, control 2,
+# h_hat, vartheta_hat, f 2, sel 2, status), and the copies of a record alive at once (the
+# device's buffer and the host's arrays)
+_RECORD_VALUES, _RECORD_COPIES = 24, 2
+
+
+def free_memory() -> int | None:
+    """Bytes of memory free now (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(cfg: SimConfig, B: int) -> None:
+    """Refuse, before anything is compiled, a run whose record would not fit in half the free
+    memory: a ValueError with the estimate and what to change (record_every, duration, B)."""
+    if cfg.record_every <= 0:
+        return
+    rows = math.ceil(cfg.n_control / cfg.record_every)
+    need = B * rows * _RECORD_VALUES * np.dtype(cfg.dtype).itemsize * _RECORD_COPIES
+    free = free_memory()
+    if free is not None and need > 0.5 * free:
+        raise ValueError(f"the record of this run needs about {need / 1e9:.3g} GB ({B} scenario(s) x {rows} recorded "
+                         f"instants, sim.record_every = {cfg.record_every}), more than half of the {free / 1e9:.3g} GB "
+                         f"free: raise sim.record_every, shorten sim.duration, run fewer scenarios at once, or "
+                         f"set sim.record_every = 0 (metrics only)")
 
 
 def _check_cfg(cfg) -> None:
@@ -218,6 +249,7 @@ def simulate(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=No
     """
     _check_cfg(cfg)
     check_shapes(sc, batched=False)
+    check_memory(cfg, 1)
     controller = _controller(controller)
     if key is not None:
         key = _check_key(key, None)
@@ -263,6 +295,7 @@ def simulate_batch(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, 
     """
     _check_cfg(cfg)
     B = batch_size(sc)
+    check_memory(cfg, B)
     controller = _controller(controller)
     why = None
     if validate:

@@ -249,7 +249,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     # the first chunk includes the compile: the rate counts from the next ones
     prog = Progress(n, "ftibvs-sweep", "scenarios", done=n_done, enabled=progress and pid == 0, skip_first=True)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
-    computed = 0
+    computed, compiled = 0, set()
     for g, c, idx in plan.chunks(n, csize):
         if (g, c) in done:
             continue
@@ -257,6 +257,10 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
             prog.close()
             return None
         cfg = plan.configs[g]
+        if g not in compiled and progress and pid == 0:    # said before the wait, not after it
+            compiled.add(g)
+            say(f"compiling the rollout of config group {g} ({csize} scenarios a chunk, {cfg.n_control} "
+                f"instants, {cfg.dtype}); its first chunk includes the compile")
         leaves, params, keys, report = plan.sample(idx)
         codes, chk = assumption1_codes(leaves, cfg)
         if a1_mode == "refuse" and not chk.ok.all():

@@ -61,3 +61,15 @@ def test_too_late_changes_nothing_and_bad_counts_are_refused():
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ValueError, match="n must be an integer >= 1"):
             fj.use_cpu_cores(bad)
+
+
+def test_a_record_too_large_for_memory_is_refused_before_compiling(monkeypatch):
+    from ftibvs_jax import api
+    sc, cfg, _ = fj.load("case1")
+    monkeypatch.setattr(api, "free_memory", lambda: 10 ** 8)        # 100 MB free
+    big = cfg.replace(duration=100.0, record_every=1)               # 10^4 rows x 24 values x 8 B x 2 copies
+    with pytest.raises(ValueError, match=r"needs about .* GB \(300 scenario\(s\) x 10000 recorded instants.*"
+                                         r"record_every = 0 \(metrics only\)"):
+        fj.simulate_batch(fj.stack([sc] * 300), big)
+    api.check_memory(big, 10)                                       # 38 MB: fits
+    api.check_memory(big.replace(record_every=0), 10 ** 6)          # metrics only: nothing recorded

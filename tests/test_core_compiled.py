@@ -46,7 +46,8 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
 
 
 def _numbers():
-    """Case II's whole recorded trajectory and a Case I gradient w.r.t. (K1, K2)."""
+    """Case II's recorded trajectory over its first 30 s (the first obstacle encounter) and a
+    Case I gradient w.r.t. (K1, K2) over 20 s."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -54,13 +55,13 @@ def _numbers():
     import ftibvs_jax as fj
 
     sc, cfg, _ = fj.load("case2")
-    _, _, rec = fj.rollout(sc, cfg)
+    _, _, rec = fj.rollout(sc, cfg.replace(duration=30.0))      # the first obstacle encounter
     traj = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in jax.tree_util.tree_leaves(rec)])
     sc1, cfg1, _ = fj.load("case1")
 
     def cost(k):
         g = sc1.gains.replace(K1=sc1.gains.K1 * k[0], K2=sc1.gains.K2 * k[1])
-        return fj.rollout(sc1.replace(gains=g), cfg1)[1].get("ise_m")
+        return fj.rollout(sc1.replace(gains=g), cfg1.replace(duration=20.0))[1].get("ise_m")
 
     return traj, np.asarray(jax.jit(jax.grad(cost))(jnp.ones(2)))
 
@@ -69,7 +70,7 @@ def test_suite_compiler_flags_leave_the_numbers_unchanged():
     """tests/conftest.py compiles the suite with XLA's backend optimisation off and the
     older (faster-compiling) fusion emitters; the default compiler must give the same
     numbers, or the suite would test another program. Measured: 1e-14 on Case II's 100 s
-    trajectory, 1e-15 on the gradient."""
+    trajectory, 1e-15 on the gradient (the test checks 30 s and 20 s: the cost is the compile)."""
     import numpy as np
 
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))

@@ -448,6 +448,7 @@ def test_falsify_summary_records_config_seed_and_provenance(tmp_path, monkeypatc
         tr.add(4.0, 0, 0.5)
         return tr
     monkeypatch.setattr(smod, "gradient_search", fake_search)
+    monkeypatch.setattr(importlib.import_module("falsify.methods"), "gradient_search", fake_search)
     over = {"search.starts": 2, "seed": 3, "baseline.ratio": 2.0, "baseline.enabled": False}
     prob = load_config("case2", over)
     s = falsify.cli.run(prob, tmp_path / "f", log=lambda m: None, figures=False,

@@ -68,13 +68,18 @@ def grad_check(f, x, *, directions: int = 2, eps: float | None = None, seed: int
     vec, unflat = _flat(x)
     if vec.size == 0:
         raise ValueError("grad_check: x has no float entries to differentiate")
-    out0 = f(x)
-    per = jnp.ndim(out0) == 1
-    if jnp.ndim(out0) > 1:
-        raise ValueError(f"grad_check: f must return a scalar or a vector [B] of costs, got shape {jnp.shape(out0)}")
+    shape = jax.eval_shape(f, x).shape          # traced only: nothing is computed twice
+    per = len(shape) == 1
+    if len(shape) > 1:
+        raise ValueError(f"grad_check: f must return a scalar or a vector [B] of costs, got shape {shape}")
     fv = (lambda v: jnp.mean(f(unflat(v)))) if per else (lambda v: f(unflat(v)))
-    value, g = jax.value_and_grad(fv)(vec)
-    g = np.asarray(g, np.float64)
+    if per:     # one reverse pass gives the per-scenario gradients and (their mean) the batch's
+        costs, G = jax.jit(lambda v: (f(unflat(v)), jax.jacrev(lambda u: f(unflat(u)))(v)))(vec)
+        G = np.asarray(G, np.float64)
+        value, g = jnp.mean(costs), G.mean(axis=0)
+    else:
+        value, g = jax.value_and_grad(fv)(vec)
+        g = np.asarray(g, np.float64)
     norm = float(np.sqrt(np.sum(g * g)))
     finite = bool(np.all(np.isfinite(g)) and np.isfinite(float(value)))
     if eps is None:
@@ -93,7 +98,6 @@ def grad_check(f, x, *, directions: int = 2, eps: float | None = None, seed: int
            "rel": rel, "rel_max": max(rel) if rel else math.nan, "eps": eps}
     why = []
     if per:
-        G = np.asarray(jax.jacrev(lambda v: f(unflat(v)))(vec), np.float64)
         norms = np.sqrt(np.sum(G * G, axis=1))
         ok_rows = np.isfinite(norms)
         med = float(np.median(norms[ok_rows])) if ok_rows.any() else math.nan

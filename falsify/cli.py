@@ -329,11 +329,12 @@ def config_dict(source, overrides: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from ftibvs_jax.study import add_version, run_main
+    from ftibvs_jax.study import add_version, run_main, shipped_names
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-falsify", description=__doc__.split("\n")[0])
     add_version(ap)
-    ap.add_argument("config", help="falsification config (TOML), e.g. falsify/configs/case2.toml")
+    ap.add_argument("config", help="falsification config TOML, or a shipped name: "
+                    + shipped_names(Path(__file__).parent / "configs"))
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--starts", "--n", dest="starts", type=int, help="override search.starts (the number of starts)")
     ap.add_argument("--steps", type=int, help="override search.steps")

@@ -1,4 +1,4 @@
-"""`ftibvs-sweep SPEC --out DIR`: run or resume a sweep (see sweeps/runner.py).
+"""`ftibvs-sweep SPEC --out DIR`: run or resume a Monte-Carlo sweep (docs/results.md, "Monte-Carlo sweeps").
 
 SPEC is a spec TOML file or the name of a shipped spec (sweeps/specs/NAME.toml).
 Rerunning the same command resumes an interrupted sweep (finished chunks are skipped);
@@ -17,14 +17,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+from pathlib import Path
 
 
 def main(argv=None) -> int:
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
-    from ftibvs_jax.study import add_version, run_main
+    from ftibvs_jax.study import add_version, run_main, shipped_names
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
     add_version(ap)
-    ap.add_argument("spec", help="spec TOML path or shipped spec name")
+    ap.add_argument("spec", help="spec TOML path, or a shipped spec name: "
+                    + shipped_names(Path(__file__).parent / "specs"))
     ap.add_argument("--out", required=True, help="output folder (resumed if it holds the same sweep)")
     ap.add_argument("--n", type=int, default=None, help="override the spec's n (a larger n grows a finished sweep)")
     ap.add_argument("--seed", type=int, default=None, help="override the spec's seed (another sweep)")

@@ -204,13 +204,13 @@ def _bases_text(config) -> str:
 
 
 def main(argv=None) -> int:
-    from ftibvs_jax.study import add_version, run_main
+    from ftibvs_jax.study import add_version, run_main, shipped_names
     from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
     ap = argparse.ArgumentParser(prog="ftibvs-tune", description="Tune the FTIBVSC gains by gradient descent "
                                  "through batched rollouts, with a CMA-ES baseline and an evaluation.")
     add_version(ap)
-    ap.add_argument("config", help="tuning config TOML (or a shipped name: case1_tracking, obstacles_safety, obstacles_soft, "
-                    "obstacles_segment, obstacles_surrogate)")
+    ap.add_argument("config", help="tuning config TOML, or a shipped name: "
+                    + shipped_names(Path(__file__).parent / "configs"))
     ap.add_argument("--out", required=True, help="output folder (resumes a killed run of the same config)")
     ap.add_argument("--iters", type=int, default=None, help="override optimizer.iters")
     ap.add_argument("--duration", type=float, default=None, help="override the training (and held-out) horizon "

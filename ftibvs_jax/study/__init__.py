@@ -17,13 +17,13 @@
 
 Nothing here imports matplotlib, optax or a study package.
 """
-from .config import check_keys, read_config, resolve_path
+from .config import check_keys, read_config, resolve_path, shipped_names
 from .files import RUN_FILE, atomic_json, atomic_savez, atomic_write, claim_folder
 from .progress import Progress
 from .provenance import git_info, package_version, provenance, version_string
 from .cli import add_version, resume_line, run_main
 from .timing import cost_ratio
 
-__all__ = ["check_keys", "read_config", "resolve_path",
+__all__ = ["check_keys", "read_config", "resolve_path", "shipped_names",
            "RUN_FILE", "atomic_json", "atomic_savez", "atomic_write", "claim_folder", "Progress", "cost_ratio",
            "git_info", "package_version", "provenance", "version_string", "add_version", "resume_line", "run_main"]

@@ -85,6 +85,12 @@ def check_keys(where: str, got, allowed) -> None:
         raise ValueError(f"unknown key(s) {bad} in {where}; allowed: {sorted(allowed)}")
 
 
+def shipped_names(shipped_dir: Path) -> str:
+    """The shipped configs of ``shipped_dir`` by name, comma-separated (for --help texts:
+    read from the folder, so a help text never lists a stale set)."""
+    return ", ".join(sorted(q.stem for q in Path(shipped_dir).glob("*.toml")))
+
+
 def read_config(source, what: str, shipped_dir: Path | None = None) -> tuple[dict, Path | None]:
     """(parsed dict, the file it came from or None) of a config given as a dict (deep-copied),
     a TOML path, or the name of a shipped config ``shipped_dir/NAME.toml``.
@@ -99,9 +105,8 @@ def read_config(source, what: str, shipped_dir: Path | None = None) -> tuple[dic
         if shipped is None or not shipped.exists():
             where = ""
             if shipped_dir is not None:
-                names = sorted(q.stem for q in Path(shipped_dir).glob("*.toml"))
                 where = (f" nor a shipped {what} in {Path(shipped_dir).parent.name}/{Path(shipped_dir).name}; "
-                         f"shipped: {', '.join(names)}")
+                         f"shipped: {shipped_names(shipped_dir)}")
             raise ValueError(f"no {what} {str(source)!r} (not a file{where})")
         p = shipped
     return read_toml(p), p

@@ -20,7 +20,10 @@ the feature height h, the desired pixel (m_d, n_d), beta_inf_m, beta_inf_n and e
   occlusion.
 
 Pure NumPy (no jit, no tracing); the result is a frozen ``BoundaryDesign`` whose
-``table`` is the ``[boundary]`` table and ``toml()`` its text.
+``table`` is the ``[boundary]`` table and ``toml()`` its text. Two parts live in their own
+modules and are re-exported here: the Assumption 3 check (``ftibvs_jax.design_check``) and
+the proposals for the obstacle terms (18)-(28), scaled from Case II
+(``ftibvs_jax.design_obstacles``: ``design_obstacles``, ``DELTA_DEFAULTS``).
 
 **The paper's two parameter sets** (tested in tests/test_design.py):
 
@@ -51,13 +54,17 @@ import math
 import numpy as np
 
 from .checks import number
+# re-exported: the obstacle terms and the Assumption 3 check are parts of the design
+from .design_check import check_assumption3
+from .design_obstacles import (CASE2_INPUTS, CASE2_OBSTACLE_TERMS, DELTA_DEFAULTS, LINE0_MEASURED,
+                               OBSTACLE_GAIN_KEYS, RAMP_MIN_PERIODS, ObstacleDesign, design_obstacles)
 
-# Activation widths of (24)-(26): not derived (Remark 5: set by the LiDAR's range);
-# the defaults are Sec. IV's.
-DELTA_DEFAULTS = {"delta11": 1.8, "delta12": 0.2, "delta21": 1.0, "delta22": 0.2, "delta_d": 5.0}
 BOUNDARY_KEYS = ("m_d", "n_d", "m_min", "m_max", "n_min", "n_max", "beta0", "beta_inf_m", "beta_inf_n",
                  "epsilon", "delta11", "delta12", "delta21", "delta22", "delta_d")
 BETA_NAMES = ("beta_mL", "beta_mH", "beta_nL", "beta_nH")
+__all__ = ["BETA_NAMES", "BOUNDARY_KEYS", "BoundaryDesign", "design_boundary", "desired_pixel", "apply_to_scenario",
+           "check_assumption3", "DELTA_DEFAULTS", "CASE2_INPUTS", "CASE2_OBSTACLE_TERMS", "LINE0_MEASURED",
+           "OBSTACLE_GAIN_KEYS", "RAMP_MIN_PERIODS", "ObstacleDesign", "design_obstacles"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,29 +187,59 @@ def design_boundary(*, a_m, a_n, m0, n0, width, height, r_l, r_f, h, m_d, n_d, b
         (31), ...). A failing Assumption 3 does not raise: it is listed in
         ``assumption3["failures"]``.
     """
-    a_m, a_n = _num("a_m", a_m, True), _num("a_n", a_n, True)
-    m0, n0 = _num("m0", m0), _num("n0", n0)
-    width, height = _num("width", width, True), _num("height", height, True)
-    r_l, r_f, h = _num("r_l", r_l, True), _num("r_f", r_f, True), _num("h", h, True)
-    m_d, n_d = _num("m_d", m_d), _num("n_d", n_d)
-    bm, bn = _num("beta_inf_m", beta_inf_m, True), _num("beta_inf_n", beta_inf_n, True)
-    eps = _num("epsilon", epsilon, True)
+    v = _scalars(a_m=a_m, a_n=a_n, m0=m0, n0=n0, width=width, height=height, r_l=r_l, r_f=r_f, h=h, m_d=m_d,
+                 n_d=n_d, beta_inf_m=beta_inf_m, beta_inf_n=beta_inf_n, epsilon=epsilon, deltas=deltas)
+    notes = []
+    box, n_coll = _box(v, m_min, m_max, n_min, n_max, allow_below_collision, notes)
+    _check_tube(v, box)
+    lower, upper, intervals = _bounds31(v, box)
+    beta0 = _beta0(beta0, v, box, intervals)
+    a_m, a_n, m0, n0, h, m_d, n_d = (v[k] for k in ("a_m", "a_n", "m0", "n0", "h", "m_d", "n_d"))
+    x_d = a_n * h / (n0 - n_d) if n_d < n0 else math.inf
+    y_d = (m0 - m_d) * x_d / a_m
+    x_lo = a_n * h / (n0 - box["n_min"])
+    x_hi = a_n * h / (n0 - box["n_max"]) if box["n_max"] < n0 else math.inf
+    table = {"m_d": m_d, "n_d": n_d, **box, "beta0": list(beta0), "beta_inf_m": v["beta_inf_m"],
+             "beta_inf_n": v["beta_inf_n"], "epsilon": v["epsilon"], **v["deltas"]}
+    a3 = None
+    if (leader0 is None) != (follower0 is None):
+        raise ValueError("give both leader0 and follower0 (or neither) to check Assumption 3")
+    if leader0 is not None:
+        a3 = check_assumption3(_pose("leader0", leader0), _pose("follower0", follower0), table,
+                               **{k: v[k] for k in ("a_m", "a_n", "m0", "n0", "r_l", "r_f", "h")}, obstacles=obstacles)
+    return BoundaryDesign(table=table, n_collision=n_coll, n_image_max=v["height"], lower=lower, upper=upper,
+                          intervals=intervals, desired_relative=(x_d, y_d), x_pf_range=(x_lo, x_hi),
+                          assumption3=a3, notes=tuple(notes))
+
+
+def _scalars(*, deltas: dict, **kw) -> dict:
+    """The numbers of ``design_boundary``, checked (ValueError naming the argument), with
+    ``deltas`` (the activation widths, default ``DELTA_DEFAULTS``) as a dict."""
+    positive = ("a_m", "a_n", "width", "height", "r_l", "r_f", "h", "beta_inf_m", "beta_inf_n", "epsilon")
+    v = {k: _num(k, kw[k], k in positive) for k in ("a_m", "a_n", "m0", "n0", "width", "height", "r_l", "r_f", "h",
+                                                     "m_d", "n_d", "beta_inf_m", "beta_inf_n", "epsilon")}
     bad = set(deltas) - set(DELTA_DEFAULTS)
     if bad:
         raise ValueError(f"unknown argument(s) {sorted(bad)}; the activation widths are {sorted(DELTA_DEFAULTS)}")
-    dl = {k: _num(k, deltas.get(k, v), True) for k, v in DELTA_DEFAULTS.items()}
+    v["deltas"] = {k: _num(k, deltas.get(k, d), True) for k, d in DELTA_DEFAULTS.items()}
+    n0, m0, width, height = v["n0"], v["m0"], v["width"], v["height"]
     if not 0 < n0 < height:
         raise ValueError(f"n0 must lie inside the image (0, height) = (0, {height:g}) px, got {n0:g}")
     if not 0 < m0 < width:
         raise ValueError(f"m0 must lie inside the image (0, width) = (0, {width:g}) px, got {m0:g}")
-    notes = []
+    return v
 
+
+def _box(v: dict, m_min, m_max, n_min, n_max, allow_below_collision: bool, notes: list) -> tuple[dict, float]:
+    """({m_min, m_max, n_min, n_max} of the box (10), the collision bound (px)); a note is
+    appended to ``notes`` for each choice that leaves the paper's guarantees."""
+    width, height, n0 = v["width"], v["height"], v["n0"]
     m_min = 0.0 if m_min is None else _num("m_min", m_min)
     m_max = width if m_max is None else _num("m_max", m_max)
     if not 0 <= m_min < m_max <= width:
         raise ValueError(f"m_min, m_max must satisfy 0 <= m_min < m_max <= width = {width:g} px, "
                          f"got {m_min:g}, {m_max:g}")
-    n_coll = n0 - a_n * h / (r_l + r_f)
+    n_coll = n0 - v["a_n"] * v["h"] / (v["r_l"] + v["r_f"])
     if n_min is None:
         n_min = max(0.0, n_coll)
     else:
@@ -222,22 +259,39 @@ def design_boundary(*, a_m, a_n, m0, n0, width, height, r_l, r_f, h, m_d, n_d, b
     if n_max > n0:
         notes.append(f"n_max = {n_max:g} px lies below the horizon row n0 = {n0:g}: for h > 0 the feature "
                      f"never has n > n0, so the rows above n0 are unused (and G of (33) is singular at n = n0)")
+    return {"m_min": m_min, "m_max": m_max, "n_min": n_min, "n_max": n_max}, n_coll
 
-    for s, lo, d, hi, binf in (("m", m_min, m_d, m_max, bm), ("n", n_min, n_d, n_max, bn)):
+
+def _check_tube(v: dict, box: dict) -> None:
+    """The desired pixel strictly inside the box, and the steady tube (-beta_inf, beta_inf)
+    where p of (22) is <= 0 (at least epsilon inside each edge)."""
+    eps = v["epsilon"]
+    for s in ("m", "n"):
+        lo, d, hi, binf = box[f"{s}_min"], v[f"{s}_d"], box[f"{s}_max"], v[f"beta_inf_{s}"]
         if not lo < d < hi:
             raise ValueError(f"{s}_d must lie strictly inside the box ({s}_min, {s}_max) = ({lo:g}, {hi:g}) px, "
                              f"got {d:g}")
         room = min(d - lo, hi - d) - eps
-        # the steady tube (-beta_inf, beta_inf) must sit where p of (22) is <= 0
         if binf > room:
             raise ValueError(f"beta_inf_{s} = {binf:g} px is too wide for the box: it must be <= "
                              f"min({s}_d - {s}_min, {s}_max - {s}_d) - epsilon = {room:g} px")
 
+
+def _bounds31(v: dict, box: dict) -> tuple[tuple, tuple, tuple]:
+    """(lower, upper, intervals) of (31) for (beta_mL, beta_mH, beta_nL, beta_nH): lower
+    bounds as positive numbers, admissible intervals (-lower - eps, upper + eps)."""
+    eps, bm, bn, m_d, n_d = (v[k] for k in ("epsilon", "beta_inf_m", "beta_inf_n", "m_d", "n_d"))
+    m_min, m_max, n_min, n_max = (box[k] for k in ("m_min", "m_max", "n_min", "n_max"))
     lower = (m_d - m_min - eps, m_d - m_min - 2 * bm - eps, n_d - n_min - eps, n_d - n_min - 2 * bn - eps)
     upper = (m_max - m_d - 2 * bm - eps, m_max - m_d - eps, n_max - n_d - 2 * bn - eps, n_max - n_d - eps)
-    intervals = tuple((-lo - eps, hi + eps) for lo, hi in zip(lower, upper))
+    return lower, upper, tuple((-lo - eps, hi + eps) for lo, hi in zip(lower, upper))
+
+
+def _beta0(beta0, v: dict, box: dict, intervals: tuple) -> tuple:
+    """beta(0): the box corners (29)-(30) by default, else the given [4], each in its
+    admissible interval of (31) and with beta_L(0) < 0 < beta_H(0)."""
     if beta0 is None:
-        beta0 = (m_min - m_d, m_max - m_d, n_min - n_d, n_max - n_d)
+        beta0 = (box["m_min"] - v["m_d"], box["m_max"] - v["m_d"], box["n_min"] - v["n_d"], box["n_max"] - v["n_d"])
     else:
         b = np.asarray(beta0, dtype=np.float64)
         if b.shape != (4,) or not np.all(np.isfinite(b)):
@@ -251,24 +305,7 @@ def design_boundary(*, a_m, a_n, m0, n0, width, height, r_l, r_f, h, m_d, n_d, b
             if not beta0[jl] < 0 < beta0[jh]:
                 raise ValueError(f"beta0 for e_{s} must satisfy beta_{s}L(0) < 0 < beta_{s}H(0), got "
                                  f"({beta0[jl]:g}, {beta0[jh]:g})")
-    beta0 = tuple(float(x) for x in beta0)
-
-    x_d = a_n * h / (n0 - n_d) if n_d < n0 else math.inf
-    y_d = (m0 - m_d) * x_d / a_m
-    x_lo = a_n * h / (n0 - n_min)
-    x_hi = a_n * h / (n0 - n_max) if n_max < n0 else math.inf
-
-    table = {"m_d": m_d, "n_d": n_d, "m_min": m_min, "m_max": m_max, "n_min": n_min, "n_max": n_max,
-             "beta0": list(beta0), "beta_inf_m": bm, "beta_inf_n": bn, "epsilon": eps, **dl}
-    a3 = None
-    if (leader0 is None) != (follower0 is None):
-        raise ValueError("give both leader0 and follower0 (or neither) to check Assumption 3")
-    if leader0 is not None:
-        a3 = check_assumption3(_pose("leader0", leader0), _pose("follower0", follower0), table,
-                               a_m=a_m, a_n=a_n, m0=m0, n0=n0, r_l=r_l, r_f=r_f, h=h, obstacles=obstacles)
-    return BoundaryDesign(table=table, n_collision=n_coll, n_image_max=height, lower=lower, upper=upper,
-                          intervals=intervals, desired_relative=(x_d, y_d), x_pf_range=(x_lo, x_hi),
-                          assumption3=a3, notes=tuple(notes))
+    return tuple(float(x) for x in beta0)
 
 
 def desired_pixel(x_pf, y_pf, *, a_m, a_n, m0, n0, h) -> tuple[float, float]:
@@ -287,76 +324,6 @@ def desired_pixel(x_pf, y_pf, *, a_m, a_n, m0, n0, h) -> tuple[float, float]:
     return m0 - a_m * _num("y_pf", y_pf) / x_pf, n0 - a_n * h / x_pf
 
 
-def check_assumption3(leader0, follower0, table, *, a_m, a_n, m0, n0, r_l, r_f, h, obstacles=None) -> dict:
-    """Assumption 3 at t = 0 (and the beta(0) condition of (14)), with (5)-(7) in NumPy.
-
-    Args:
-      leader0: [3] pose (x, y m, theta rad) of the leader at t = 0.
-      follower0: [3] pose of the follower at t = 0.
-      table: a ``[boundary]`` table (``BoundaryDesign.table``).
-      a_m, a_n, m0, n0: intrinsics (px).
-      r_l, r_f, h: safe radii and feature height (m).
-      obstacles: optional (centers [N, 2], radii [N]) (m); Line 0 is the infinite
-        line (the simulator's default ``line0 = "line"``).
-
-    Returns:
-      dict: pixel (m, n), error (e_m, e_n), x_pf, d_lf (m) and ``failures`` (list of str,
-      empty when everything holds). The same conditions as the simulator's eager checks
-      (``validate_scenario``), tested against them.
-    """
-    L, F = np.asarray(leader0, np.float64), np.asarray(follower0, np.float64)
-    dx, dy = L[0] - F[0], L[1] - F[1]
-    c, s = math.cos(F[2]), math.sin(F[2])
-    x_pf, y_pf = c * dx + s * dy, -s * dx + c * dy                    # (5)
-    d_lf = math.hypot(dx, dy)
-    t = table
-    fails = []
-    if not x_pf > 0:
-        fails.append(f"the feature is behind the camera (x_pf = {x_pf:.6g} m, must be > 0): turn the follower "
-                     f"towards the leader")
-        m = n = math.nan
-    else:
-        m, n = m0 - a_m * y_pf / x_pf, n0 - a_n * h / x_pf              # (7)
-        if not t["m_min"] <= m <= t["m_max"]:
-            fails.append(f"initial m = {m:.6g} px is outside [m_min, m_max] = [{t['m_min']:g}, {t['m_max']:g}] "
-                         f"(the leader's bearing y_pf/x_pf = {y_pf / x_pf:.4g} must lie in "
-                         f"[{(m0 - t['m_max']) / a_m:.4g}, {(m0 - t['m_min']) / a_m:.4g}])")
-        if not t["n_min"] <= n <= t["n_max"]:
-            x_lo = a_n * h / (n0 - t["n_min"])
-            x_hi = a_n * h / (n0 - t["n_max"]) if t["n_max"] < n0 else math.inf
-            fails.append(f"initial n = {n:.6g} px is outside [n_min, n_max] = [{t['n_min']:g}, {t['n_max']:g}] "
-                         f"(the distance ahead x_pf = {x_pf:.4g} m must lie in [{x_lo:.4g}, {x_hi:.4g}] m)")
-    e = (m - t["m_d"], n - t["n_d"])
-    b = t["beta0"]
-    if x_pf > 0 and not (b[0] < e[0] < b[1] and b[2] < e[1] < b[3]):
-        fails.append(f"initial error (e_m, e_n) = ({e[0]:.6g}, {e[1]:.6g}) px must lie inside beta(0) (14): "
-                     f"({b[0]:g}, {b[1]:g}) x ({b[2]:g}, {b[3]:g})")
-    if not d_lf >= r_l + r_f:
-        fails.append(f"the robots collide at t = 0 (d_lf = {d_lf:.6g} m, must be >= r_l + r_f = {r_l + r_f:g} m)")
-    if obstacles is not None:
-        C = np.asarray(obstacles[0], np.float64).reshape(-1, 2)
-        R = np.asarray(obstacles[1], np.float64).reshape(-1)
-        if C.shape[0] != R.shape[0]:
-            raise ValueError(f"obstacles: {C.shape[0]} centers but {R.shape[0]} radii")
-        u = F[:2] - L[:2]                      # Line 0: P(lam) = lam P_f + (1 - lam) P_l
-        uu = float(u @ u)
-        for j, (cj, rj) in enumerate(zip(C, R)):
-            r_jf = math.hypot(*(F[:2] - cj)) - rj
-            if not r_jf > r_f:
-                fails.append(f"the follower is inside obstacle {j} at t = 0 (r_jf = {r_jf:.6g} m, must be > "
-                             f"r_f = {r_f:g} m)")
-            clr = math.hypot(*(L[:2] - cj)) - rj
-            if not clr > r_l:
-                fails.append(f"the leader is inside obstacle {j} at t = 0 (clearance {clr:.6g} m, must be > "
-                             f"r_l = {r_l:g} m)")
-            lam = float((cj - L[:2]) @ u) / uu if uu > 0 else 0.0
-            foot = L[:2] + lam * u
-            d_j = math.hypot(*(cj - foot)) - rj
-            if 0 < lam < 1 and not d_j > 0:
-                fails.append(f"obstacle {j} occludes the leader at t = 0 (d_j = {d_j:.6g} m, must be > 0)")
-    return {"pixel": (m, n), "error": e, "x_pf": x_pf, "d_lf": d_lf, "failures": fails}
-
-
 def apply_to_scenario(doc: dict, design: BoundaryDesign, *, camera: dict | None = None,
                       robots: dict | None = None) -> dict:
     """A scenario document (parsed TOML) with its ``[boundary]`` replaced by ``design``'s
@@ -369,151 +336,3 @@ def apply_to_scenario(doc: dict, design: BoundaryDesign, *, camera: dict | None 
     if robots:
         doc["robots"] = dict(doc.get("robots", {})) | robots
     return doc
-
-
-# ---------------------------------------------------------------------------------------
-# The obstacle terms (18)-(28): delta_*, kappa_p, k1, k2 and Line 0, scaled from Case II.
-# ---------------------------------------------------------------------------------------
-
-# Sec. IV, Case II: the inputs the rules are anchored to, and the values they reproduce.
-CASE2_INPUTS = dict(a_m=376.1587, a_n=376.1587, m0=320.0, n0=240.0, m_d=480.0, n_d=200.0, h=0.3, r_f=0.8,
-                    speed=1.0, control_period=0.01)
-CASE2_OBSTACLE_TERMS = dict(delta11=1.8, delta12=0.2, delta21=1.0, delta22=0.2, delta_d=5.0,
-                            kappa_p=2.0, k1=40.0, k2=0.1)
-OBSTACLE_GAIN_KEYS = ("kappa_p", "k1", "k2")
-RAMP_MIN_PERIODS = 10      # every activation ramp spans at least this many control periods
-# The success rates behind line0 = "segment" for user scenarios (docs/design.md §7.11):
-# sweeps/specs/case2_obstacle_fields.toml with n = 200 and line0 = "line" / "segment" (float32;
-# seeds 2 and 3 at 40 s with along = [5, 38]; seed 2 at its own 100 s).
-LINE0_MEASURED = ("measured on 200 random Case II obstacle fields: ok 48.5 % with 'line' vs 66.0 % with 'segment' "
-                  "(40 s), 55.0 vs 72.0 % (another seed), 49.0 vs 60.5 % (100 s)")
-
-
-def _sig(x: float, digits: int = 4) -> float:
-    """``x`` rounded to ``digits`` significant digits (the proposals are design values,
-    not measurements; Case II's inputs give Case II's round numbers back exactly)."""
-    return float(f"{x:.{digits - 1}e}")
-
-
-def _geometry(a_m, a_n, m0, n0, m_d, n_d, h):
-    x = a_n * h / (n0 - n_d)
-    return x, (m0 - m_d) * x / a_m
-
-
-@dataclasses.dataclass(frozen=True)
-class ObstacleDesign:
-    """Proposed parameters of the obstacle terms (18)-(28) and Line 0, with the reasons.
-
-    Attributes:
-      values: delta11, delta12, delta21, delta22, delta_d ([boundary]); kappa_p, k1, k2
-        ([gains]); line0 ([sim]).
-      reasons: one line per parameter: the value, the rule and the numbers it came from.
-      d_lf: the desired leader-follower distance (m) the lambda-widths are measured in.
-    """
-    values: dict
-    reasons: tuple
-    d_lf: float
-
-    @property
-    def boundary(self) -> dict:
-        """The activation widths, keys of the ``[boundary]`` table."""
-        return {k: self.values[k] for k in DELTA_DEFAULTS}
-
-    @property
-    def gains(self) -> dict:
-        """kappa_p, k1, k2, keys of the ``[gains]`` table."""
-        return {k: self.values[k] for k in OBSTACLE_GAIN_KEYS}
-
-    def report(self) -> str:
-        return "\n".join(["obstacle terms (18)-(28), proposed (scaled from Sec. IV Case II):"]
-                         + [f"  {r}" for r in self.reasons])
-
-
-def design_obstacles(*, a_m, a_n, m0, n0, m_d, n_d, h, r_f, speed, control_period=0.01,
-                     line0="segment") -> ObstacleDesign:
-    """Propose delta11, delta12, delta21, delta22, delta_d, kappa_p, k1, k2 and line0 for
-    a camera, a follower radius and a leader speed, by keeping what Case II's values mean
-    physically (docs/design.md §7, "Scaling the obstacle terms"):
-
-    * lambda of Line 0 is a fraction of the leader-follower distance d_lf (here the
-      desired one, sqrt(x_pf^2 + y_pf^2) at the desired pixel). The ramp-in widths
-      delta11, delta21 (f_j rises from lambda = -delta_j1, ahead of the leader) keep Case
-      II's look-ahead *time* delta_j1 d_lf / v_l (5.519 s and 3.066 s); the ramp-out
-      widths delta12, delta22 (behind the follower) keep Case II's ramp-out *distance* in
-      follower radii, delta_j2 d_lf / r_f = 0.7665. Every ramp spans at least
-      ``RAMP_MIN_PERIODS`` control periods of the leader's travel.
-    * delta_d acts on f1 - f2 in [-1, 1]: dimensionless, Case II's 5 is kept.
-    * kappa_p (1/m) multiplies the overlap rho (m): kappa_p r_f = 1.6 is kept.
-    * k1 (px m^2/s): at the edge of full activation (f_j = 1, rho_j = 0, d_j = r_f,
-      r_j = d_lf) the term k1/(d_j r_j) turns the leader's bearing at k1/(a_m r_f d_lf)
-      rad/s, a lateral drift at the leader of k1/(a_m r_f) m/s: kept at Case II's
-      0.1329 v_l.
-    * k2 (px/s): between two obstacles ((1 - f12)(f1 + f2) = 2) the tube's n-edges move
-      at 2 k2 px/s, an approach at 2 k2 x_pf^2/(a_n h) m/s: kept at Case II's 1.411 % of v_l.
-    * line0: "segment" for user scenarios (measured, ``LINE0_MEASURED``); the paper's
-      scenarios keep "line".
-
-    Args:
-      a_m, a_n, m0, n0: intrinsics (px); m_d, n_d: desired pixel (px), n_d < n0.
-      h: feature height (m); r_f: follower safe radius (m).
-      speed: the leader's top speed v_l (m/s, > 0); control_period: T_c (s).
-      line0: "segment" (default) or "line".
-
-    Returns:
-      ObstacleDesign. Case II's inputs (``CASE2_INPUTS``) give ``CASE2_OBSTACLE_TERMS``
-      exactly (tested).
-    """
-    a_m, a_n, h, r_f = (_num(k, v, True) for k, v in (("a_m", a_m), ("a_n", a_n), ("h", h), ("r_f", r_f)))
-    m0, n0, m_d, n_d = (_num(k, v) for k, v in (("m0", m0), ("n0", n0), ("m_d", m_d), ("n_d", n_d)))
-    v = float(number("speed (the leader's top speed v_l)", speed, lo=0, strict=True, unit="m/s"))
-    tc = float(number("control_period", control_period, lo=0, strict=True, unit="s"))
-    if line0 not in ("line", "segment"):
-        raise ValueError(f"line0 must be 'line' or 'segment', got {line0!r}")
-    if not n_d < n0:
-        raise ValueError(f"n_d must be < n0 = {n0:g} px (the feature at a finite distance ahead), got {n_d:g}")
-    x, y = _geometry(a_m, a_n, m0, n0, m_d, n_d, h)
-    d = math.hypot(x, y)
-    ref = CASE2_INPUTS
-    xr, yr = _geometry(*(ref[k] for k in ("a_m", "a_n", "m0", "n0", "m_d", "n_d", "h")))
-    dr, vr, rr = math.hypot(xr, yr), ref["speed"], ref["r_f"]
-    P = CASE2_OBSTACLE_TERMS
-    floor = RAMP_MIN_PERIODS * v * tc / d
-    vals, why = {}, []
-    fl = lambda val: (max(val, floor), val < floor)
-    for k, side in (("delta11", "left"), ("delta21", "right")):
-        T = P[k] * dr / vr                                     # s, Case II's look-ahead time
-        val, low = fl(_sig(T * v / d))
-        vals[k] = _sig(val)
-        why.append(f"{k} = {vals[k]:g}: f ramps in from lambda = -{k} ({side} obstacle, (24)-(25)), "
-                   f"{k}*d_lf/v_l = Case II's look-ahead {T:.4g} s; {T:.4g} s x v_l {v:g} m/s / d_lf {d:.4g} m"
-                   + (f"; raised to {RAMP_MIN_PERIODS} control periods ({floor:.4g})" if low else ""))
-    for k in ("delta12", "delta22"):
-        c = P[k] * dr / rr                                     # ramp-out distance in follower radii
-        val, low = fl(_sig(c * r_f / d))
-        vals[k] = _sig(val)
-        why.append(f"{k} = {vals[k]:g}: f ramps out until {k}*d_lf behind the follower = Case II's "
-                   f"{c:.4g} r_f; {c:.4g} x r_f {r_f:g} m / d_lf {d:.4g} m"
-                   + (f"; raised to {RAMP_MIN_PERIODS} control periods ({floor:.4g})" if low else ""))
-    vals["delta_d"] = P["delta_d"]
-    why.append(f"delta_d = {vals['delta_d']:g}: (26) acts on f1 - f2 in [-1, 1], no unit to scale: Case II's value "
-               f"(with delta_d > 1, (1 - f12) is partly active beside one obstacle, design §7.8)")
-    kp = P["kappa_p"] * rr
-    vals["kappa_p"] = _sig(kp / r_f)
-    why.append(f"kappa_p = {vals['kappa_p']:g} 1/m: exp(kappa_p rho) with rho in m, kappa_p*r_f = Case II's {kp:.4g}; "
-               f"{kp:.4g} / r_f {r_f:g} m")
-    c1 = P["k1"] / (ref["a_m"] * rr * vr)
-    vals["k1"] = _sig(c1 * a_m * r_f * v)
-    why.append(f"k1 = {vals['k1']:g} px m^2/s: at f = 1, rho = 0, d_j = r_f, r_j = d_lf the term k1/(d_j r_j) drifts "
-               f"the leader sideways at k1/(a_m r_f) = Case II's {c1:.4g} v_l; {c1:.4g} x a_m {a_m:g} px x r_f {r_f:g} m "
-               f"x v_l {v:g} m/s")
-    c2 = 2 * P["k2"] * xr ** 2 / (ref["a_n"] * ref["h"] * vr)
-    vals["k2"] = _sig(c2 * v * a_n * h / (2 * x * x))
-    why.append(f"k2 = {vals['k2']:g} px/s: between two obstacles the n-tube moves at 2 k2 px/s, an approach at "
-               f"2 k2 x_pf^2/(a_n h) = Case II's {100 * c2:.4g} % of v_l; {c2:.4g} x v_l {v:g} m/s x a_n {a_n:g} px "
-               f"x h {h:g} m / (2 x_pf^2), x_pf {x:.4g} m")
-    vals["line0"] = line0
-    why.append(f"line0 = \"{line0}\": " + (
-        "distances to the leader-follower segment, so an obstacle ahead of the leader on the far side is not "
-        "selected with a tiny d_j (design §7.11); " + LINE0_MEASURED if line0 == "segment" else
-        "the paper's infinite Line 0 (design §7.11; 'segment' is measured better: " + LINE0_MEASURED + ")"))
-    return ObstacleDesign(values=vals, reasons=tuple(why), d_lf=d)

@@ -30,8 +30,8 @@ print("ROWS " + json.dumps([(n, k, v, o) for n, k, _, v, o, _ in rows]))
 
 
 def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("XLA_FLAGS", None)
+    from tests._env import subprocess_env
+    env = subprocess_env(default_compiler=True)
     r = subprocess.run([sys.executable, "-c", _SCRIPT], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -73,8 +73,8 @@ def test_suite_compiler_flags_leave_the_numbers_unchanged():
     trajectory, 1e-15 on the gradient (the test checks 30 s and 20 s: the cost is the compile)."""
     import numpy as np
 
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("XLA_FLAGS", None)
+    from tests._env import subprocess_env
+    env = subprocess_env(default_compiler=True)
     script = ("import jax, json; jax.config.update('jax_enable_x64', True)\n"
               "from tests.test_core_compiled import _numbers\n"
               "t, g = _numbers(); print('NUM ' + json.dumps([t.tolist(), g.tolist()]))\n")

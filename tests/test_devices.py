@@ -29,12 +29,8 @@ print("ok", jax.device_count())
 
 
 def _env(**kw):
-    env = {k: v for k, v in os.environ.items() if k != "FTIBVS_CPU_DEVICES"}
-    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
-                                if "force_host_platform_device_count" not in f)
-    env.update(kw)
-    env["PYTHONPATH"] = ROOT
-    return env
+    from tests._env import subprocess_env
+    return subprocess_env(every_core=True, **kw)
 
 
 @pytest.mark.skipif(devices.cpu_cores() < 2, reason="one core: nothing to split")

@@ -23,9 +23,9 @@ from sweeps import broadcast_scenario
 from sweeps.build import build_sweep, check_leaves
 
 ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 # the suite's compiler flags (tests/conftest.py) without any device count of the caller's
-ENV["XLA_FLAGS"] = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+from tests._env import subprocess_env  # noqa: E402
+ENV = subprocess_env()
 
 
 @pytest.fixture(scope="module")
@@ -304,7 +304,7 @@ def _sharded_and_distributed_equal_one_device(resumed, env, tmp_path):
     ~1 ulp, so the bitwise check is made in float64)."""
     spec = json.dumps(load_spec(str(resumed[0])).to_dict())
     one = (resumed[2] / "results.csv").read_bytes()
-    e2 = {**env, "XLA_FLAGS": env["XLA_FLAGS"] + " --xla_force_host_platform_device_count=2"}
+    e2 = subprocess_env(base=env, devices=2)
     r = subprocess.run([sys.executable, "-c", MULTI, spec, str(tmp_path), "local"], env=e2, cwd=ROOT,
                        capture_output=True, timeout=180)
     assert r.returncode == 0, r.stderr.decode()[-3000:]

@@ -140,7 +140,8 @@ def test_ctrl_c_during_compilation_exits_at_once():
     import signal
     import subprocess
     import sys
-    env = dict(os.environ, XLA_FLAGS="")       # the default (slow) compiler: seconds to compile
+    from tests._env import subprocess_env
+    env = subprocess_env(default_compiler=True)     # the default (slow) compiler: seconds to compile
     p = subprocess.Popen([sys.executable, "-c", CHILD_COMPILE], stderr=subprocess.PIPE, text=True, env=env)
     for line in p.stderr:                       # wait for the event, not for a time
         if line.startswith("compiling"):

@@ -332,8 +332,8 @@ def test_ctrl_c_mid_run_exits_130_not_a_crash(tmp_path):
     """A console run interrupted mid-run ends with 130 and the one line. (Before run_main's
     os._exit, the same command interrupted at 3-5 s from a plain Python parent ended in
     SIGSEGV, -11; under pytest the crash did not reproduce, so this holds the exit path.)"""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("XLA_FLAGS", None)      # the default compiler, as a user runs it (the crash needed it)
+    from tests._env import subprocess_env
+    env = subprocess_env(default_compiler=True)     # the default compiler, as a user runs it (the crash needed it)
     p = subprocess.Popen([sys.executable, "-m", "ftibvs_jax.cli", "simulate", "case2", "--duration", "600",
                           "--out", str(tmp_path / "s")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)

@@ -117,42 +117,84 @@ def run(args) -> int:
         check_out_file(args.out, example="designed.toml")   # before any work: not '', not a folder, a writable folder
     src = _scenario_doc(args.from_, "--from") if args.from_ else {}
     fw, bw = f"--from {args.from_}", f"--base {args.base}"
+    bd = lambda k: _num(src, fw, "boundary", k)
+    vals = _values(args, src, fw)
+    # the box and beta(0) are re-derived unless given explicitly (a --from file's box is not copied)
+    box = {k: getattr(args, k) for k in ("m_min", "m_max", "n_min", "n_max")}
+    deltas = {k: bd(k) for k in DELTA_DEFAULTS if bd(k) is not None}
+    base = _scenario_doc(args.base, "--base") if args.base else {}
+    leader0, follower0, obstacles = _initial_poses(args, src, base, fw, bw)
+    speed, speed_src, tc = _speed_and_period(args, src, base, fw, bw)
+    prop, deltas, gains, line0, kept = _obstacle_terms(args, src, fw, vals, deltas, speed, tc)
+    des = design_boundary(**vals, **box, beta0=args.beta0, allow_below_collision=args.allow_below_collision,
+                          leader0=leader0, follower0=follower0, obstacles=obstacles, **deltas)
+    print(des.report())
+    print(f"leader speed v_l = {speed:g} m/s ({speed_src}), control period {tc:g} s")
+    print(prop.report())
+    for k in kept:
+        print(f"  note: {k}")
+    text = des.toml() + ("# and for the scenario's [gains] and [sim] (ftibvs design --base writes them):\n"
+                         + "".join(f"#   {k} = {gains[k]!r}\n" for k in OBSTACLE_GAIN_KEYS)
+                         + f"#   line0 = \"{line0}\"\n")
+    if args.base:
+        text = _scenario_text(args, base, bw, des, vals, gains, line0, leader0, follower0)
+    if args.out and not des.ok:
+        print(f"not written: {args.out} (Assumption 3 fails at the initial poses; fix them or the design)")
+    elif args.out:
+        out = Path(args.out)
+        atomic_write(out, text)           # a unique temporary name, removed if the write fails
+        print(f"wrote {out}")
+    else:
+        print(text, end="")
+    return 0 if des.ok else 1
+
+
+_FLAGS = {"a_m": "--focal or --a-m", "a_n": "--focal or --a-n", "width": "--width", "height": "--height",
+          "m0": "--m0", "n0": "--n0", "r_l": "--r-l", "r_f": "--r-f", "h": "--h", "m_d": "--desired or --desired-at",
+          "n_d": "--desired or --desired-at", "beta_inf_m": "--beta-inf", "beta_inf_n": "--beta-inf",
+          "epsilon": "--epsilon"}
+
+
+def _pick(v, default):
+    return default if v is None else v
+
+
+def _values(args, src: dict, fw: str) -> dict:
+    """The camera, robot and boundary numbers of ``design_boundary``: each flag, else the
+    --from scenario's value (the image size twice its principal point, the desired pixel
+    from --desired-at); a ValueError names the flags still missing."""
     cam = lambda k: _num(src, fw, "camera", k)
     rob = lambda k: _num(src, fw, "robots", k)
     bd = lambda k: _num(src, fw, "boundary", k)
-    pick = lambda v, default: default if v is None else v
-    a_m = pick(args.a_m, pick(args.focal, cam("a_m")))
-    a_n = pick(args.a_n, pick(args.focal, cam("a_n")))
-    width = pick(args.width, None if cam("m0") is None else 2 * cam("m0"))
-    height = pick(args.height, None if cam("n0") is None else 2 * cam("n0"))
-    vals = {"a_m": a_m, "a_n": a_n, "width": width, "height": height,
-            "m0": pick(args.m0, pick(cam("m0"), None if width is None else width / 2)),
-            "n0": pick(args.n0, pick(cam("n0"), None if height is None else height / 2)),
-            "r_l": pick(args.r_l, rob("r_l")), "r_f": pick(args.r_f, rob("r_f")), "h": pick(args.h, rob("h")),
+    width = _pick(args.width, None if cam("m0") is None else 2 * cam("m0"))
+    height = _pick(args.height, None if cam("n0") is None else 2 * cam("n0"))
+    vals = {"a_m": _pick(args.a_m, _pick(args.focal, cam("a_m"))), "a_n": _pick(args.a_n, _pick(args.focal, cam("a_n"))),
+            "width": width, "height": height,
+            "m0": _pick(args.m0, _pick(cam("m0"), None if width is None else width / 2)),
+            "n0": _pick(args.n0, _pick(cam("n0"), None if height is None else height / 2)),
+            "r_l": _pick(args.r_l, rob("r_l")), "r_f": _pick(args.r_f, rob("r_f")), "h": _pick(args.h, rob("h")),
             "m_d": args.desired[0] if args.desired else bd("m_d"),
             "n_d": args.desired[1] if args.desired else bd("n_d"),
             "beta_inf_m": args.beta_inf[0] if args.beta_inf else bd("beta_inf_m"),
             "beta_inf_n": args.beta_inf[1] if args.beta_inf else bd("beta_inf_n"),
-            "epsilon": pick(args.epsilon, bd("epsilon"))}
-    flag = {"a_m": "--focal or --a-m", "a_n": "--focal or --a-n", "width": "--width", "height": "--height",
-            "m0": "--m0", "n0": "--n0", "r_l": "--r-l", "r_f": "--r-f", "h": "--h", "m_d": "--desired or --desired-at",
-            "n_d": "--desired or --desired-at", "beta_inf_m": "--beta-inf", "beta_inf_n": "--beta-inf", "epsilon": "--epsilon"}
+            "epsilon": _pick(args.epsilon, bd("epsilon"))}
     if args.desired_at:
         if args.desired:
             raise ValueError("give --desired or --desired-at, not both")
         if None not in (vals["a_m"], vals["a_n"], vals["m0"], vals["n0"], vals["h"]):
             vals["m_d"], vals["n_d"] = desired_pixel(*args.desired_at, **{k: vals[k] for k in (
                 "a_m", "a_n", "m0", "n0", "h")})
-    missing = sorted({flag[k] for k, v in vals.items() if v is None})
+    missing = sorted({_FLAGS[k] for k, v in vals.items() if v is None})
     if missing:
         raise ValueError(f"ftibvs design needs {', '.join(missing)} (or --from SCENARIO to take them from a file)")
-    # the box and beta(0) are re-derived unless given explicitly (a --from file's box is not copied)
-    box = {k: getattr(args, k) for k in ("m_min", "m_max", "n_min", "n_max")}
-    deltas = {k: bd(k) for k in DELTA_DEFAULTS if bd(k) is not None}
-    # Assumption 3 is checked where the scenario will start: the given poses, else those of
-    # --from, else those of --base (with that file's obstacles)
-    base = _scenario_doc(args.base, "--base") if args.base else {}
-    pose = lambda k: pick(getattr(args, k), pick(_nums(src, fw, "robots", k, (3,)), _nums(base, bw, "robots", k, (3,))))
+    return vals
+
+
+def _initial_poses(args, src: dict, base: dict, fw: str, bw: str) -> tuple:
+    """(leader0, follower0, obstacles) at which Assumption 3 is checked, where the scenario
+    will start: the given poses, else those of --from, else those of --base (with that
+    file's obstacles); (None, None, ...) when a pose is missing."""
+    pose = lambda k: _pick(getattr(args, k), _pick(_nums(src, fw, "robots", k, (3,)), _nums(base, bw, "robots", k, (3,))))
     leader0, follower0 = pose("leader0"), pose("follower0")
     obstacles = None
     ob, ow = (base, bw) if args.base else (src, fw)
@@ -164,8 +206,12 @@ def run(args) -> int:
         obstacles = (centers, radii)
     if leader0 is None or follower0 is None:
         leader0 = follower0 = None
-    # the obstacle terms: a --from file's values are kept (as every other value is); the
-    # rest is proposed for this camera, follower and leader speed (design.design_obstacles)
+    return leader0, follower0, obstacles
+
+
+def _speed_and_period(args, src: dict, base: dict, fw: str, bw: str) -> tuple:
+    """(v_l (m/s), where it came from, T_c (s)): the flags, else the --from then the --base
+    scenario's (the largest |v| of its [leader] schedule), else Case II's 1 m/s and 0.01 s."""
     speed, speed_src = args.speed, "--speed"
     for doc, w in ((src, fw), (base, bw)):
         if speed is None and doc.get("leader", {}).get("v") is not None:
@@ -177,7 +223,13 @@ def run(args) -> int:
     for doc, w in ((src, fw), (base, bw)):
         if tc is None:
             tc = _num(doc, w, "sim", "control_period")
-    tc = 0.01 if tc is None else tc
+    return speed, speed_src, 0.01 if tc is None else tc
+
+
+def _obstacle_terms(args, src: dict, fw: str, vals: dict, deltas: dict, speed: float, tc: float) -> tuple:
+    """(proposal, deltas, gains, line0, notes): the obstacle terms proposed for this camera,
+    follower and leader speed (``design_obstacles``), where a --from file's own values are
+    kept (as every other value is) unless --propose; a note for each value kept."""
     line0 = args.line0 or src.get("sim", {}).get("line0") or "segment"
     prop = design_obstacles(a_m=vals["a_m"], a_n=vals["a_n"], m0=vals["m0"], n0=vals["n0"], m_d=vals["m_d"],
                             n_d=vals["n_d"], h=vals["h"], r_f=vals["r_f"], speed=speed, control_period=tc,
@@ -197,44 +249,29 @@ def run(args) -> int:
                 kept.append(f"{k} = {g:g} kept from {fw} (proposed {prop.values[k]:g})")
     if args.line0 is None and "line0" in src.get("sim", {}) and line0 != "segment":
         kept.append(f"line0 = \"{line0}\" kept from {fw} (proposed \"segment\" for your own scenarios)")
-    deltas = prop.boundary | deltas
-    des = design_boundary(**vals, **box, beta0=args.beta0, allow_below_collision=args.allow_below_collision,
-                          leader0=leader0, follower0=follower0, obstacles=obstacles, **deltas)
-    print(des.report())
-    print(f"leader speed v_l = {speed:g} m/s ({speed_src}), control period {tc:g} s")
-    print(prop.report())
-    for k in kept:
-        print(f"  note: {k}")
-    text = des.toml() + ("# and for the scenario's [gains] and [sim] (ftibvs design --base writes them):\n"
-                         + "".join(f"#   {k} = {gains[k]!r}\n" for k in OBSTACLE_GAIN_KEYS)
-                         + f"#   line0 = \"{line0}\"\n")
-    if args.base:
-        camera = {"a_m": vals["a_m"], "a_n": vals["a_n"], "m0": vals["m0"], "n0": vals["n0"]}
-        robots = {"r_l": vals["r_l"], "r_f": vals["r_f"], "h": vals["h"]}
-        if leader0 is not None:
-            robots |= {"leader0": list(map(float, leader0)), "follower0": list(map(float, follower0))}
-        doc = apply_to_scenario(base, des, camera=camera, robots=robots)
-        doc["gains"] = dict(doc.get("gains", {})) | gains
-        doc["sim"] = dict(doc.get("sim", {})) | {"line0": line0}
-        if "camera_model" in base:
-            doc["camera_model"] = dict(doc["camera"])
-            print("note: [camera_model] (the camera the controller assumes) is written equal to the designed "
-                  "[camera]: a later edit of [camera] alone makes them differ (a calibration error); edit "
-                  "both, or delete [camera_model] to use [camera] for both")
-        try:
-            sc, cfg, meta = parse(doc)
-        except ValueError as exc:
-            raise ValueError(f"{bw}: {exc}") from None
-        meta = dict(meta, description=f"{meta.get('description', '')} [designed by ftibvs design]".strip())
-        if args.out:
-            meta["name"] = Path(args.out).stem
-        text = dumps(sc, cfg, meta)
-    if args.out and not des.ok:
-        print(f"not written: {args.out} (Assumption 3 fails at the initial poses; fix them or the design)")
-    elif args.out:
-        out = Path(args.out)
-        atomic_write(out, text)           # a unique temporary name, removed if the write fails
-        print(f"wrote {out}")
-    else:
-        print(text, end="")
-    return 0 if des.ok else 1
+    return prop, prop.boundary | deltas, gains, line0, kept
+
+
+def _scenario_text(args, base: dict, bw: str, des, vals: dict, gains: dict, line0: str, leader0, follower0) -> str:
+    """The --base scenario with the designed camera, robots, boundary, obstacle gains and
+    line0, as TOML text (parsed first: a ValueError names --base)."""
+    camera = {"a_m": vals["a_m"], "a_n": vals["a_n"], "m0": vals["m0"], "n0": vals["n0"]}
+    robots = {"r_l": vals["r_l"], "r_f": vals["r_f"], "h": vals["h"]}
+    if leader0 is not None:
+        robots |= {"leader0": list(map(float, leader0)), "follower0": list(map(float, follower0))}
+    doc = apply_to_scenario(base, des, camera=camera, robots=robots)
+    doc["gains"] = dict(doc.get("gains", {})) | gains
+    doc["sim"] = dict(doc.get("sim", {})) | {"line0": line0}
+    if "camera_model" in base:
+        doc["camera_model"] = dict(doc["camera"])
+        print("note: [camera_model] (the camera the controller assumes) is written equal to the designed "
+              "[camera]: a later edit of [camera] alone makes them differ (a calibration error); edit "
+              "both, or delete [camera_model] to use [camera] for both")
+    try:
+        sc, cfg, meta = parse(doc)
+    except ValueError as exc:
+        raise ValueError(f"{bw}: {exc}") from None
+    meta = dict(meta, description=f"{meta.get('description', '')} [designed by ftibvs design]".strip())
+    if args.out:
+        meta["name"] = Path(args.out).stem
+    return dumps(sc, cfg, meta)

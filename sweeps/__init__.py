@@ -1,6 +1,7 @@
 """Monte-Carlo sweeps and robustness studies of the FTIBVSC closed loop.
 
-Modules: ``sampling`` (distributions over scenario leaves, paths, random streams),
+Modules: ``sampling`` (the ``[vary]`` language: leaf paths, modes, coupled entries; drawing
+a batch: ``sample_vary``), ``dists`` (its distributions), ``streams`` (the random streams),
 ``spec`` (the spec schema, ``load_spec``), ``build`` (sampling any chunk of a sweep:
 ``SweepPlan``; all of it: ``build_sweep``), ``recheck`` (float32 verdicts near a margin), ``runner``
 (sharded, chunked, resumable runs), ``store`` (the output folder), ``summary``, ``plots``,

@@ -11,18 +11,10 @@ Paths
 ``"table.leaf[i]"`` / ``"table.leaf[i,j]"`` one element of a vector leaf
 (``"leader.omega[1]"``, ``"robots.follower0[2]"``, ``"obstacles.centers[0,1]"``).
 
-Distributions (one TOML table per path)
----------------------------------------
-- ``{dist = "uniform", low, high}``: independent U[low, high) per element; high > low.
-- ``{dist = "normal", mean, std}``: independent N(mean, std^2) per element; std >= 0.
-- ``{dist = "choice", values = [...], weights = [...]?}``: one of the values per scenario
-  (each value is a whole leaf value, broadcast to the leaf's shape).
-- ``{dist = "grid", values = [...]}``: deterministic full factorial over all grid paths
-  (first grid path varies slowest), tiled over the n scenarios: scenario i gets grid cell
-  i mod P, P = product of the grid sizes. Make n a multiple of P for a balanced design.
-low/high/mean/std broadcast with NumPy rules against the leaf's shape: a scalar applies to
-every element, a list gives one value per element (for ``obstacles.centers`` [N, 2] a [2]
-list applies per coordinate, an [N, 2] list per element).
+Distributions (``{dist = "uniform", low, high}``, ``"normal"``, ``"choice"``, ``"grid"``;
+one TOML table per path) are described, checked and drawn in ``sweeps.dists``; the random
+streams (one key per path and per scenario, sampler version ``SAMPLER_VERSION``) are
+``sweeps.streams``. Both are re-exported here.
 
 Modes (optional key ``mode`` of a path's table)
 -----------------------------------------------
@@ -52,108 +44,30 @@ choice/grid: the values), applied to the base values, must keep a positive-only 
 > 0 and a field of ``ftibvs_jax.config.PLAUSIBLE`` in its plausible range (unless named
 in ``sim.implausible``): ``check_support`` refuses such a distribution at load, naming the
 field, the distribution and the valid range, instead of redrawing its bad draws.
-
-Randomness (STYLE 6): ``key`` is an int seed, a new-style ``jax.random.key`` or raw key
-data (uint32[2]). Each path gets its own key ``fold_in(key, crc32(path))``, so adding or
-removing one path leaves the draws of the others unchanged, and each scenario i its own
-key ``fold_in(path key, i)`` (sampler version 2, ``SAMPLER_VERSION``): the values of
-scenario i depend on the seed and i only, never on n or on which other scenarios are
-drawn with it, so a sweep is sampled chunk by chunk in bounded memory, a larger n keeps
-the first n scenarios, and drawing scenarios [a, b) alone equals drawing [0, n) and
-slicing. Uniform bits come from ``jax.random.bits`` and are turned into float64 in NumPy,
-so the sampled values are the same with and without ``jax_enable_x64``.
 """
 from __future__ import annotations
 
 import dataclasses
-import functools
 import re
-import zlib
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import ftibvs_jax as fj
 from ftibvs_jax import checks
 
+# re-exported: the distributions and random streams of the [vary] language
+from .dists import DISTS, NORMAL_SUPPORT, broadcast_number, check_dist, describe, draw, support
+from .streams import MAX_ROWS, SAMPLER_VERSION, as_key, normal01, path_key, row_bits, uniform01
+
 SHAPES = fj.SCENARIO_SHAPES
-DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
-         "choice": ("values",), "grid": ("values",)}
-_OPTIONAL = {"choice": ("weights",)}
 MODES = ("per_element", "scale", "offset", "set")
-NORMAL_SUPPORT = 5.0   # a normal's draws are checked at load over mean +- 5 std
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _PATH_RE = re.compile(r"^([a-z_]+)\.([A-Za-z0-9_]+)(?:\[([0-9, ]+)\])?$")
-
-
-# --------------------------------------------------------------------------------------
-# keys and random numbers
-# --------------------------------------------------------------------------------------
-def as_key(key) -> jax.Array:
-    """An int seed, a typed key or raw key data (uint32[2]) -> a typed jax.random key."""
-    if isinstance(key, (int, np.integer)):
-        return jax.random.key(int(key))
-    key = jax.numpy.asarray(key) if not isinstance(key, jax.Array) else key
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        return key
-    return jax.random.wrap_key_data(jax.numpy.asarray(key, jax.numpy.uint32))
-
-
-def path_key(key, name: str) -> jax.Array:
-    """The key of one path (or named stream): fold_in(key, crc32(name))."""
-    return jax.random.fold_in(as_key(key), zlib.crc32(name.encode()) & 0x7FFFFFFF)
-
-
-SAMPLER_VERSION = 2      # 2: one key per scenario (fold_in(path key, i)); part of the sweep hash
-MAX_ROWS = 2 ** 32       # scenario indices are folded in as uint32
-
-
-@functools.lru_cache(maxsize=None)
-def _row_bits_fn(k: int):
-    def one(kd, i):
-        return jax.random.bits(jax.random.fold_in(jax.random.wrap_key_data(kd), i), (k,), jnp.uint32)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
-
-
-def row_bits(key, rows, k: int) -> np.ndarray:
-    """uint32 [R, k]: k random words of each scenario index in ``rows`` [R], from the
-    scenario's own key fold_in(key, i)."""
-    rows = np.asarray(rows, np.int64).reshape(-1)
-    if rows.size == 0:
-        return np.zeros((0, k), np.uint32)
-    kd = jax.random.key_data(as_key(key))
-    # pad to a power of two (>= 64): one compile per bucket, not per batch size
-    R = rows.size
-    P = max(64, 1 << (R - 1).bit_length())
-    padded = np.zeros(P, np.uint32)
-    padded[:R] = rows
-    return np.asarray(_row_bits_fn(int(k))(kd, jnp.asarray(padded)))[:R]
-
-
-def _bits_to_unit(bits: np.ndarray, S: int) -> np.ndarray:
-    b = bits.astype(np.uint64)
-    hi, lo = b[:, :S] >> np.uint64(5), b[:, S:2 * S] >> np.uint64(6)  # 27 + 26 bits
-    return (hi.astype(np.float64) * 67108864.0 + lo.astype(np.float64)) / 9007199254740992.0
-
-
-def uniform01(key, rows, shape=()) -> np.ndarray:
-    """float64 U[0, 1) [R, *shape] with 53 random bits per value (independent of
-    jax_enable_x64) for the scenario indices ``rows`` [R] (or range(rows) for an int)."""
-    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
-    S = int(np.prod(shape, dtype=np.int64))
-    return _bits_to_unit(row_bits(key, rows, 2 * S), S).reshape((rows.size,) + tuple(shape))
-
-
-def normal01(key, rows, shape=()) -> np.ndarray:
-    """float64 standard normals [R, *shape] (Box-Muller on two ``uniform01`` streams)."""
-    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
-    S = int(np.prod(shape, dtype=np.int64))
-    bits = row_bits(key, rows, 4 * S)
-    u1 = 1.0 - _bits_to_unit(bits[:, :2 * S], S)  # (0, 1]
-    u2 = _bits_to_unit(bits[:, 2 * S:], S)
-    return (np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)).reshape((rows.size,) + tuple(shape))
+__all__ = ["SHAPES", "MODES", "LeafPath", "parse_path", "split_mode", "check_vary", "VaryEntry", "vary_entries",
+           "check_support", "apply_vary", "broadcast_scenario", "build_scenario", "sample_columns", "columns_of",
+           "sample_vary", "DISTS", "NORMAL_SUPPORT", "broadcast_number", "check_dist", "describe", "draw", "support",
+           "MAX_ROWS", "SAMPLER_VERSION", "as_key", "normal01", "path_key", "row_bits", "uniform01"]
 
 
 # --------------------------------------------------------------------------------------
@@ -216,83 +130,9 @@ def parse_path(path: str, base: fj.Scenario, where: str = "vary") -> LeafPath:
     return LeafPath(path.strip(), table, leaf, index, shape)
 
 
-def broadcast_number(path, name, v, shape):
-    """``v`` as float64 broadcast to ``shape``; ValueError naming ``path.name`` otherwise."""
-    a = checks.array(f"vary.{path}.{name}", v)      # "0.26", false, [0, "5"], deep lists refused
-    # inf is a value only of the actuator limits (no limit), never a distribution parameter
-    inf_ok = name.startswith("values[") and path.split("[")[0].endswith(("v_max", "omega_max"))
-    if np.any(np.isnan(a)) or not (inf_ok or np.all(np.isfinite(a))):
-        raise ValueError(f"vary.{path}.{name} must be finite, got {checks.short(v)}")
-    try:
-        return np.broadcast_to(a, shape)
-    except ValueError:
-        raise ValueError(f"vary.{path}.{name} has shape {a.shape}, which does not broadcast to the "
-                         f"shape {shape} of {path}") from None
-
-
-def check_dist(path: str, table: Any, shape: tuple = ()) -> dict:
-    """Validate one distribution table; returns it with numeric fields as arrays."""
-    if not isinstance(table, dict):
-        raise ValueError(f"vary.{path} must be a table like {{dist = \"uniform\", low = .., high = ..}}, "
-                         f"got {table!r}")
-    dist = checks.choice(f"vary.{path}.dist", table.get("dist"), sorted(DISTS))
-    allowed = set(DISTS[dist]) | set(_OPTIONAL.get(dist, ())) | {"dist"}
-    bad = set(table) - allowed
-    if bad:
-        raise ValueError(f"vary.{path}: unknown key(s) {sorted(bad)} for dist = {dist!r}; "
-                         f"allowed: {sorted(allowed)}")
-    missing = set(DISTS[dist]) - set(table)
-    if missing:
-        raise ValueError(f"vary.{path}: dist = {dist!r} needs key(s) {sorted(missing)}")
-    out = {"dist": dist}
-    if dist == "uniform":
-        lo, hi = broadcast_number(path, "low", table["low"], shape), broadcast_number(path, "high", table["high"], shape)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ValueError(f"vary.{path}: low and high must be finite")
-        if np.any(hi <= lo):
-            raise ValueError(f"vary.{path}: empty range, need high > low, got low = {np.asarray(table['low']).tolist()}, "
-                             f"high = {np.asarray(table['high']).tolist()}")
-        out.update(low=lo, high=hi)
-    elif dist == "normal":
-        mu, sd = broadcast_number(path, "mean", table["mean"], shape), broadcast_number(path, "std", table["std"], shape)
-        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sd))) or np.any(sd < 0):
-            raise ValueError(f"vary.{path}: need finite mean and std >= 0, got mean = "
-                             f"{np.asarray(table['mean']).tolist()}, std = {np.asarray(table['std']).tolist()}")
-        out.update(mean=mu, std=sd)
-    else:
-        vals = table["values"]
-        if not isinstance(vals, (list, tuple)) or len(vals) == 0:
-            raise ValueError(f"vary.{path}.values must be a non-empty list, got {vals!r}")
-        out["values"] = np.stack([broadcast_number(path, f"values[{i}]", v, shape) for i, v in enumerate(vals)])
-        if dist == "choice" and "weights" in table:
-            w = np.asarray(checks.numbers(f"vary.{path}.weights", table["weights"], n=len(vals), lo=0.0,
-                                          unit="relative probabilities"), np.float64)
-            if not np.sum(w) > 0 or not np.isfinite(np.sum(w)):
-                raise ValueError(f"vary.{path}.weights must be {len(vals)} finite numbers >= 0 with a positive "
-                                 f"sum, got {checks.short(table['weights'])}")
-            out["weights"] = w / w.sum()
-    return out
-
-
-def draw(key, d: dict, rows, shape: tuple) -> np.ndarray:
-    """Values [R, *shape] of the checked distribution ``d`` for the scenario indices
-    ``rows`` [R] (an int n: range(n)); a choice picks one whole value per scenario."""
-    rows = np.arange(rows) if np.ndim(rows) == 0 else np.asarray(rows)
-    dist = d["dist"]
-    if dist == "uniform":
-        return d["low"] + (d["high"] - d["low"]) * uniform01(key, rows, shape)
-    if dist == "normal":
-        return d["mean"] + d["std"] * normal01(key, rows, shape)
-    # choice
-    u = uniform01(key, rows)
-    w = d.get("weights")
-    if w is None:
-        idx = np.minimum((u * len(d["values"])).astype(np.int64), len(d["values"]) - 1)
-    else:
-        idx = np.minimum(np.searchsorted(np.cumsum(w), u, side="right"), len(w) - 1)
-    return d["values"][idx]
-
-
+# --------------------------------------------------------------------------------------
+# [vary] entries: modes, coupled factors, the checks at load
+# --------------------------------------------------------------------------------------
 def split_mode(path: str, table: Any) -> tuple[str, Any]:
     """(mode, the distribution table without ``mode``) of one ``[vary]`` entry."""
     if not isinstance(table, dict) or "mode" not in table:
@@ -307,22 +147,6 @@ def check_vary(lp: "LeafPath", table: Any) -> tuple[str, dict, tuple]:
     mode, t = split_mode(lp.text, table)
     shape = lp.shape if mode == "per_element" else ()
     return mode, check_dist(lp.text, t, shape), shape
-
-
-def support(d: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(lowest, highest) draw of the checked distribution ``d`` (a normal: mean -+ 5 std)."""
-    if d["dist"] == "uniform":
-        return d["low"], d["high"]
-    if d["dist"] == "normal":
-        return d["mean"] - NORMAL_SUPPORT * d["std"], d["mean"] + NORMAL_SUPPORT * d["std"]
-    return d["values"].min(axis=0), d["values"].max(axis=0)
-
-
-def describe(d: dict, mode: str | None = None) -> str:
-    """The distribution as the spec wrote it: "dist = 'uniform', mode = 'scale', low = 0.5, ..."."""
-    kv = {k: (np.asarray(v).tolist() if np.size(v) > 1 else float(np.asarray(v).ravel()[0]))
-          for k, v in d.items() if k != "dist"}
-    return f"dist = {d['dist']!r}, " + (f"mode = {mode!r}, " if mode else "") + ", ".join(f"{k} = {checks.short(v, 40)}" for k, v in kv.items())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -432,6 +256,9 @@ def apply_vary(arr: np.ndarray, lp: "LeafPath", mode: str, v: np.ndarray) -> Non
         arr[sel] = v
 
 
+# --------------------------------------------------------------------------------------
+# scenarios: leaves broadcast, drawn and rebuilt
+# --------------------------------------------------------------------------------------
 def _leaf_get(sc, table, leaf):
     return np.asarray(getattr(getattr(sc, table), leaf), np.float64)
 

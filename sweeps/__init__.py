@@ -4,7 +4,8 @@ Modules: ``sampling`` (the ``[vary]`` language: leaf paths, modes, coupled entri
 a batch: ``sample_vary``), ``dists`` (its distributions), ``streams`` (the random streams),
 ``spec`` (the spec schema, ``load_spec``), ``build`` (sampling any chunk of a sweep:
 ``SweepPlan``; all of it: ``build_sweep``), ``recheck`` (float32 verdicts near a margin), ``runner``
-(sharded, chunked, resumable runs), ``store`` (the output folder), ``summary``, ``plots``,
+(sharded, chunked, resumable runs), ``chunks`` (its sharded chunk program), ``results`` (the
+results table: metric columns, Assumption 1, assembling the chunks), ``store`` (the output folder), ``summary``, ``plots``,
 ``export`` (failures as replayable TOML), ``cli`` (``ftibvs-sweep SPEC --out DIR``).
 """
 from .sampling import (LeafPath, as_key, broadcast_number, broadcast_scenario, build_scenario, check_dist,

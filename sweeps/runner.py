@@ -24,12 +24,14 @@ bounded by the chunk size whatever n). A finished chunk is written atomically; a
 skips it, so a killed sweep resumed with the same command ends with the same results as
 an uninterrupted one, and a rerun with a larger n grows the sweep (scenario i does not
 depend on n: the full chunks are kept, the partial last chunk of each group recomputed).
+
+The chunk program (mesh, ``chunk_function``, sharded feeding and reading back) is
+``sweeps.chunks``; the results table (metric columns, Assumption 1, ``assemble``) is
+``sweeps.results``; both are re-exported here.
 """
 from __future__ import annotations
 
-import functools
 import json
-import math
 import sys
 import time
 import zipfile
@@ -37,137 +39,24 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import ftibvs_jax as fj
-from ftibvs_jax import assumption1 as a1
 from ftibvs_jax import metrics
 from ftibvs_jax.study import Progress, atomic_savez, atomic_write, provenance, resume_line
 
 from . import store
-from .build import SweepPlan, merge_reports
-from .sampling import SAMPLER_VERSION, build_scenario
+from .build import SweepPlan
+# re-exported: the chunk program (sweeps.chunks) and the results table (sweeps.results)
+from .chunks import (CHUNK_KEYS, chunk_function, effective_chunk_size, global_array, local_rows, make_mesh,
+                     plan_chunks, run_padded)
+from .results import (A1_DEFAULT, A1_HINT, METRIC_COLUMNS, METRIC_NAMES, apply_assumption1, assemble,
+                      assumption1_codes, metrics_table, refuse_a1)
+from .sampling import SAMPLER_VERSION
 from .spec import SweepSpec, check_count, load_spec
 
-# The table's metric columns, named by ftibvs_jax.metrics (units in metrics.UNITS).
-METRIC_NAMES = tuple(f"min_{k}" for k in metrics.MARGIN_NAMES) + (
-    "settle_m", "settle_n", "final_error_m", "final_error_n", "rms_error_m", "rms_error_n", "peak_v",
-    "peak_omega", "effort", "ok_time")
-METRIC_COLUMNS = ("status", "status_name", "event_time") + METRIC_NAMES
-_CHUNK_KEYS = ("status", "event_time", "mins", "ints", "peaks", "settle", "final_error", "n_ok")
-A1_DEFAULT = "drop"        # a sweep's default for scenarios that break Assumption 1 (spec key assumption1)
-A1_HINT = ('set assumption1 = "drop" (leave them out and count them) or "flag" (keep and mark them) in the spec, '
-           'or change the distributions')
-
-
-def assumption1_codes(leaves: dict, cfg) -> tuple[np.ndarray, "a1.Check"]:
-    """Reason codes [R] (fixed-width str; "" = holds) of Assumption 1 along each sampled
-    leader path over the run (``ftibvs_jax.assumption1.check``), and the check itself."""
-    chk = a1.check_leaves(leaves, cfg.duration)
-    return np.asarray(chk.reason.astype(str), dtype="U40"), chk
-
-
-def _refuse_a1(chk, idx) -> None:
-    a1.refuse(chk, names=[f"scenario {int(i)} of the sweep" for i in idx],
-              hint=f'assumption1 = "refuse"; {A1_HINT}')
-
-
-def apply_assumption1(table: dict, mode: str) -> dict:
-    """Apply the spec's ``assumption1`` mode to an assembled table (column ``assumption1``:
-    the reason codes): "flag" keeps every row, "drop" leaves out the rows that break it,
-    "refuse" raises. Returns the summary's record {mode, n, broken, by_reason, ok_broken}."""
-    why = np.asarray(table["assumption1"]).astype(str)
-    bad = why != ""
-    st = np.asarray(table["status"])
-    info = {"mode": mode, "n": int(why.size), "broken": int(bad.sum()),
-            "by_reason": {r: int(np.sum(why == r)) for r in a1.REASONS if np.any(why == r)},
-            "ok_broken": int(np.sum(bad & (st == 0)))}
-    if mode == "refuse" and bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"scenario {int(table['index'][i])} of the sweep breaks Assumption 1 ({why[i]}; "
-                         f"{int(bad.sum())} of {why.size} do); assumption1 = \"refuse\"; {A1_HINT}")
-    if mode == "drop" and bad.any():
-        keep = ~bad
-        for k in list(table):
-            v = np.asarray(table[k])
-            if v.ndim and v.shape[0] == why.size:
-                table[k] = v[keep]
-    return info
-
-
-def make_mesh(devices=None) -> Mesh:
-    """A 1-D mesh named "batch" over ``devices`` (default: all devices of all processes)."""
-    return Mesh(np.asarray(jax.devices() if devices is None else devices), ("batch",))
-
-
-@functools.lru_cache(maxsize=None)
-def chunk_function(cfg: fj.SimConfig, mesh: Mesh):
-    """The jitted chunk: vmap of ``fj.rollout`` (metrics-only) sharded on the batch axis.
-
-    (scenarios [B], keys [B, 2], controller) -> dict of [B, ...] arrays (status,
-    event_time, mins, ints, peaks, settle, final_error, n_ok). The controller is an
-    argument (a pytree: its switches are static, its parameters replicated), so one
-    compile serves every controller of the same structure; cached per (cfg, mesh).
-    """
-    shard = NamedSharding(mesh, PartitionSpec("batch"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-
-    def run(sc, keys, controller):
-        st, m, _ = jax.vmap(lambda s, k: fj.rollout(s, cfg, controller, k))(sc, keys)
-        return {"status": st.status, "event_time": st.event_time, "mins": m.mins,
-                "ints": m.ints, "peaks": m.peaks, "settle": m.settle,
-                "final_error": m.final_error, "n_ok": m.n_ok}
-
-    return jax.jit(run, in_shardings=(shard, shard, replicated), out_shardings=shard)
-
-
-def global_array(x: np.ndarray, sharding: NamedSharding):
-    # Each process provides the shards of its own devices (all processes hold x).
-    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-
-def _local_rows(arr) -> tuple[np.ndarray, np.ndarray]:
-    """(row indices, values) of the shards of ``arr`` addressable by this process."""
-    rows, vals, seen = [], [], set()
-    for s in arr.addressable_shards:
-        sl = s.index[0]
-        start = 0 if sl.start is None else sl.start
-        if start in seen:
-            continue  # a replicated shard
-        seen.add(start)
-        data = np.asarray(s.data)
-        rows.append(np.arange(start, start + data.shape[0]))
-        vals.append(data)
-    order = np.argsort([r[0] for r in rows])
-    return np.concatenate([rows[i] for i in order]), np.concatenate([vals[i] for i in order])
-
-
-def plan_chunks(sweep, chunk_size: int, n: int | None = None) -> list:
-    """[(group, chunk id, global indices)] of a ``Sweep`` (or ``SweepPlan`` with ``n``):
-    chunk c of group g = the scenarios c*chunk_size .. of group g, in index order."""
-    if isinstance(sweep, SweepPlan):
-        return list(sweep.chunks(int(n), chunk_size))
-    plan = []
-    for g in range(len(sweep.configs)):
-        idx = np.flatnonzero(sweep.group == g)
-        for c in range(math.ceil(idx.size / chunk_size)):
-            plan.append((g, c, idx[c * chunk_size:(c + 1) * chunk_size]))
-    return plan
-
-
-def effective_chunk_size(chunk_size: int, n_devices: int) -> int:
-    return int(math.ceil(chunk_size / n_devices) * n_devices)
-
-
-def _metrics_table(data: dict, cfgs: list, group: np.ndarray) -> dict:
-    """The metric columns (``METRIC_COLUMNS``) of the chunk arrays ``data`` (float64)."""
-    st = data["status"].astype(np.int64)
-    T_c = np.asarray([c.control_period for c in cfgs])[group]
-    run = fj.Running(**{k: np.asarray(data[k], np.float64 if k != "n_ok" else np.int64)
-                        for k in ("mins", "ints", "peaks", "settle", "final_error", "n_ok")})
-    named = metrics.named(run, T_c)
-    return {"status": st, "status_name": np.asarray(fj.STATUS_NAMES, dtype=object)[st],
-            "event_time": np.asarray(data["event_time"], np.float64), **{k: named[k] for k in METRIC_NAMES}}
+__all__ = ["run_sweep", "compare_controllers", "CHUNK_KEYS", "chunk_function", "effective_chunk_size",
+           "global_array", "make_mesh", "plan_chunks", "A1_DEFAULT", "A1_HINT", "METRIC_COLUMNS", "METRIC_NAMES",
+           "apply_assumption1", "assemble", "assumption1_codes"]
 
 
 def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = True,
@@ -195,60 +84,29 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
     call does not): a ValueError says so otherwise. A damaged (e.g. truncated) chunk file
     is moved aside to ``*.damaged`` and its chunk recomputed.
     """
-    from types import SimpleNamespace
-
-    from . import summary as summ
-
     spec = load_spec(spec)
     out = Path(out_dir)
     n = check_count("n", spec.n if n is None else n)
     chunk_size = check_count("chunk_size", spec.chunk_size if chunk_size is None else chunk_size)
     plan = SweepPlan(spec)
     a1_mode = spec.assumption1 or A1_DEFAULT
-    if any(c.dtype == "float64" for c in plan.configs) and not jax.config.jax_enable_x64:
-        raise ValueError('this sweep runs in float64 (sim.dtype): call jax.config.update("jax_enable_x64", True) '
-                         'first (ftibvs-sweep does), or set [sim] dtype = "float32"')
     rc = dict(spec.recheck or {})
-    if rc.get("float64") and jax.process_count() > 1:
-        raise ValueError("recheck.float64 runs on process 0 alone: not available under jax.distributed (run the "
-                         "sweep with near_margin flags only, then recheck the flagged scenarios in one process)")
-    if rc.get("float64") and not jax.config.jax_enable_x64:
-        raise ValueError('recheck.float64 re-runs scenarios in float64: call jax.config.update("jax_enable_x64", '
-                         'True) first (ftibvs-sweep does)')
+    _check_x64(plan, rc)
     mesh = make_mesh(devices)
-    n_dev = mesh.devices.size
-    csize = effective_chunk_size(chunk_size, n_dev)
+    csize = effective_chunk_size(chunk_size, mesh.devices.size)
     h = spec.hash()
     manifest = {"name": spec.name, "hash": h, "n": n, "chunk_size": chunk_size,
                 "configs": [vars(c) for c in plan.configs], "spec": spec.to_dict(), "sampler": SAMPLER_VERSION,
                 "jax": jax.__version__}
-    pid, nproc = jax.process_index(), jax.process_count()
+    pid = jax.process_index()
     say = (lambda msg: print(f"ftibvs-sweep: {msg}", file=sys.stderr)) if (pid == 0 and not quiet) else (lambda m: None)
-    if pid == 0:
-        old = store.open_folder(out, manifest)
-        if old is not None and old.get("n") != n:           # grow: the old partial chunks are recomputed
-            for g, c, idx in plan.chunks(int(old["n"]), csize):
-                if idx.size < csize:
-                    store.remove_chunk(out, g, c)
-            store.write_manifest(out, manifest)
-            say(f"growing {out} from n = {old['n']} to n = {n} (its full chunks are kept)")
-    else:
-        _wait_for(out / store.MANIFEST)
-        store.open_folder(out, manifest, check_n=False)
-    done = store.done_chunks(out)
-    if pid == 0:
-        for p in store.damaged_parts(out, done):
-            say(f"{p} is damaged (unreadable, or its SHA-256 is not the one in the chunk index: truncated "
-                f"or altered?): moved to {p.name}.damaged, "
-                "recomputing its chunk")
-        done = store.done_chunks(out)
+    done = _open_folder(out, plan, manifest, csize, say)
     n_done = sum(idx.size for g, c, idx in plan.chunks(n, csize) if (g, c) in done) if done else 0
     if n_done:
         say(resume_line("ftibvs-sweep", out, n_done, n, "scenarios already done",
                         f"{len(done)} chunk(s); computing the other {n - n_done}").removeprefix("ftibvs-sweep: "))
     # the first chunk includes the compile: the rate counts from the next ones
     prog = Progress(n, "ftibvs-sweep", "scenarios", done=n_done, enabled=progress and pid == 0, skip_first=True)
-    shard = NamedSharding(mesh, PartitionSpec("batch"))
     computed, compiled = 0, set()
     for g, c, idx in plan.chunks(n, csize):
         if (g, c) in done:
@@ -261,32 +119,7 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
             compiled.add(g)
             say(f"compiling the rollout of config group {g} ({csize} scenarios a chunk, {cfg.n_control} "
                 f"instants, {cfg.dtype}); its first chunk includes the compile")
-        leaves, params, keys, report = plan.sample(idx)
-        codes, chk = assumption1_codes(leaves, cfg)
-        if a1_mode == "refuse" and not chk.ok.all():
-            _refuse_a1(chk, idx)
-        pos = np.concatenate([np.arange(idx.size), np.full(csize - idx.size, idx.size - 1)])
-        sc = build_scenario({k: np.asarray(v[pos], np.dtype(cfg.dtype)) for k, v in leaves.items()})
-        fn = chunk_function(cfg, mesh)
-        res = fn(jax.tree_util.tree_map(lambda x: global_array(x, shard), sc), global_array(keys[pos], shard),
-                 plan.controller)
-        part = {}
-        rows = None
-        for k in _CHUNK_KEYS:
-            r, v = _local_rows(res[k])
-            rows = r if rows is None else rows
-            part[k] = v
-        keep = rows < idx.size
-        part = {k: v[keep] for k, v in part.items()}
-        local = pos[rows[keep]]
-        part["index"] = idx[local]
-        part["assumption1"] = codes[local]
-        part.update({f"p:{k}": v[local] for k, v in params.items()})
-        part["hash"] = np.asarray(h)
-        part["report"] = np.asarray(json.dumps(report))
-        path = store.part_path(out, g, c, pid, nproc)
-        if not path.exists():  # never overwrite a finished part
-            store.write_part(path, part)
+        _run_chunk(plan, g, c, idx, csize, mesh, a1_mode, h, out)
         computed += 1
         prog.update(idx.size)
     prog.close()
@@ -294,6 +127,87 @@ def run_sweep(spec, out_dir, chunk_size: int | None = None, progress: bool = Tru
         return None
     for g, c, _ in plan.chunks(n, csize):
         _wait_for_chunk(out, g, c)
+    return _finish(spec, plan, n, out, csize, h, mesh, rc, a1_mode, say, quiet=quiet, plots=plots)
+
+
+def _check_x64(plan: SweepPlan, rc: dict) -> None:
+    """A float64 sweep, or a float64 recheck, needs jax_enable_x64 on (and the recheck one
+    process): a ValueError that says so otherwise."""
+    if any(c.dtype == "float64" for c in plan.configs) and not jax.config.jax_enable_x64:
+        raise ValueError('this sweep runs in float64 (sim.dtype): call jax.config.update("jax_enable_x64", True) '
+                         'first (ftibvs-sweep does), or set [sim] dtype = "float32"')
+    if rc.get("float64") and jax.process_count() > 1:
+        raise ValueError("recheck.float64 runs on process 0 alone: not available under jax.distributed (run the "
+                         "sweep with near_margin flags only, then recheck the flagged scenarios in one process)")
+    if rc.get("float64") and not jax.config.jax_enable_x64:
+        raise ValueError('recheck.float64 re-runs scenarios in float64: call jax.config.update("jax_enable_x64", '
+                         'True) first (ftibvs-sweep does)')
+
+
+def _open_folder(out: Path, plan: SweepPlan, manifest: dict, csize: int, say) -> set:
+    """Create, resume or grow the output folder (process 0; the others wait for its
+    manifest) and return the finished chunks {(group, chunk)}. Growing removes the old
+    partial chunks; a damaged chunk file is moved aside (said) and its chunk recomputed."""
+    if jax.process_index() == 0:
+        old = store.open_folder(out, manifest)
+        if old is not None and old.get("n") != manifest["n"]:      # grow: the old partial chunks are recomputed
+            for g, c, idx in plan.chunks(int(old["n"]), csize):
+                if idx.size < csize:
+                    store.remove_chunk(out, g, c)
+            store.write_manifest(out, manifest)
+            say(f"growing {out} from n = {old['n']} to n = {manifest['n']} (its full chunks are kept)")
+    else:
+        _wait_for(out / store.MANIFEST)
+        store.open_folder(out, manifest, check_n=False)
+    done = store.done_chunks(out)
+    if jax.process_index() == 0:
+        for p in store.damaged_parts(out, done):
+            say(f"{p} is damaged (unreadable, or its SHA-256 is not the one in the chunk index: truncated "
+                f"or altered?): moved to {p.name}.damaged, "
+                "recomputing its chunk")
+        done = store.done_chunks(out)
+    return done
+
+
+def _run_chunk(plan: SweepPlan, g: int, c: int, idx: np.ndarray, csize: int, mesh, a1_mode: str, h: str,
+               out: Path) -> None:
+    """Sample chunk ``c`` of group ``g`` (scenarios ``idx``), check Assumption 1, run it padded
+    to ``csize`` and write this process's rows as its part of the chunk (never over a
+    finished part)."""
+    cfg = plan.configs[g]
+    leaves, params, keys, report = plan.sample(idx)
+    codes, chk = assumption1_codes(leaves, cfg)
+    if a1_mode == "refuse" and not chk.ok.all():
+        refuse_a1(chk, idx)
+    pos = np.concatenate([np.arange(idx.size), np.full(csize - idx.size, idx.size - 1)])
+    res = run_padded(chunk_function(cfg, mesh), leaves, keys, pos, cfg.dtype, mesh, plan.controller)
+    part = {}
+    rows = None
+    for k in CHUNK_KEYS:
+        r, v = local_rows(res[k])
+        rows = r if rows is None else rows
+        part[k] = v
+    keep = rows < idx.size
+    part = {k: v[keep] for k, v in part.items()}
+    local = pos[rows[keep]]
+    part["index"] = idx[local]
+    part["assumption1"] = codes[local]
+    part.update({f"p:{k}": v[local] for k, v in params.items()})
+    part["hash"] = np.asarray(h)
+    part["report"] = np.asarray(json.dumps(report))
+    path = store.part_path(out, g, c, jax.process_index(), jax.process_count())
+    if not path.exists():  # never overwrite a finished part
+        store.write_part(path, part)
+
+
+def _finish(spec, plan: SweepPlan, n: int, out: Path, csize: int, h: str, mesh, rc: dict, a1_mode: str, say, *,
+            quiet: bool, plots: bool) -> dict:
+    """Process 0, every chunk done: assemble the table, flag (and recheck) float32 verdicts
+    near a margin, apply the assumption1 mode, write the table, sampling.json, the summary
+    (printed unless ``quiet``) and the figures; return the table."""
+    from types import SimpleNamespace
+
+    from . import summary as summ
     table, report = assemble(plan, n, out, csize, h)
     if any(c.dtype == "float32" for c in plan.configs):
         _near_margin(table, plan, out, csize, h, mesh, rc, say)
@@ -335,7 +249,6 @@ def _near_margin(table: dict, plan: SweepPlan, out: Path, csize: int, h: str, me
             data = None
     if data is None:
         say(f"recheck: re-running {idx.size} of {table['status'].size} float32 scenarios near a margin in float64")
-        shard = NamedSharding(mesh, PartitionSpec("batch"))
         data = {}
         grp = table["group"][idx]
         for g in np.unique(grp):
@@ -346,10 +259,8 @@ def _near_margin(table: dict, plan: SweepPlan, out: Path, csize: int, h: str, me
                 sub = gi[a:a + csize]
                 leaves, _, keys, _ = plan.sample(sub)
                 pos = np.concatenate([np.arange(sub.size), np.full(-sub.size % mesh.devices.size, sub.size - 1)])
-                sc = build_scenario({k: np.asarray(v[pos], np.float64) for k, v in leaves.items()})
-                res = fn(jax.tree_util.tree_map(lambda x: global_array(x, shard), sc), global_array(keys[pos], shard),
-                         plan.controller)
-                for k in _CHUNK_KEYS:
+                res = run_padded(fn, leaves, keys, pos, "float64", mesh, plan.controller)
+                for k in CHUNK_KEYS:
                     v = np.asarray(jax.device_get(res[k]))[:sub.size]
                     buf = data.setdefault(k, np.zeros((idx.size,) + v.shape[1:], v.dtype))
                     buf[np.searchsorted(idx, sub)] = v
@@ -357,7 +268,7 @@ def _near_margin(table: dict, plan: SweepPlan, out: Path, csize: int, h: str, me
             atomic_savez(cache, hash=np.asarray(h), index=idx, **data)
     table["status_f32"] = table["status"].copy()
     if idx.size:
-        new = _metrics_table(data, plan.configs, table["group"][idx])
+        new = metrics_table(data, plan.configs, table["group"][idx])
         for k, v in new.items():
             col = np.array(table[k])          # (a writable copy)
             col[idx] = v
@@ -378,44 +289,6 @@ def _wait_for_chunk(out, g, c, timeout: float = 600.0):
         if time.time() - t0 > timeout:
             raise TimeoutError(f"waited {timeout} s for chunk g{g} c{c} from the other processes")
         time.sleep(0.05)
-
-
-def assemble(plan: SweepPlan, n: int, out: Path, csize: int, h: str) -> tuple[dict, dict]:
-    """Read every finished chunk back into one table in scenario-index order; returns
-    (table, merged sampling report)."""
-    data, params, reports = {}, {}, []
-    group = np.zeros(n, np.int64)
-    for g, c, idx in plan.chunks(n, csize):
-        ch = store.read_chunk(out, g, c)
-        if str(ch["hash"]) != h:
-            raise ValueError(f"chunk g{g} c{c} in {out} belongs to another sweep (hash {ch['hash']})")
-        if not np.array_equal(ch["index"], idx):
-            raise ValueError(f"chunk g{g} c{c} in {out} holds scenarios {ch['index'][:4]}..., expected "
-                             f"{idx[:4]}...: the folder was written with another chunking")
-        group[idx] = g
-        reports.append(json.loads(str(ch["report"])))
-        if "assumption1" not in ch:           # a chunk written before the check: check it now
-            ch = dict(ch)
-            ch["assumption1"] = assumption1_codes(plan.sample(idx)[0], plan.configs[g])[0]
-        for k, v in ch.items():
-            if k in ("hash", "report", "index"):
-                continue
-            dst = params if k.startswith("p:") else data
-            name = k[2:] if k.startswith("p:") else k
-            buf = dst.get(name)
-            if buf is None:
-                buf = dst[name] = np.zeros((n,) + v.shape[1:], np.float64 if v.dtype.kind == "f" else v.dtype)
-            buf[idx] = v
-    cfgs = plan.configs
-    table = {"index": np.arange(n), "group": group,
-             "control_period": np.asarray([c.control_period for c in cfgs])[group],
-             "delay": np.asarray([c.delay for c in cfgs], np.int64)[group]}
-    table.update(_metrics_table(data, cfgs, group))
-    table["assumption1"] = np.asarray(data["assumption1"]).astype(object)
-    for k, v in params.items():
-        if k not in ("control.period", "control.delay"):
-            table[k] = v
-    return table, merge_reports(reports, n)
 
 
 def compare_controllers(spec, out_dir, names=None, **kw) -> dict:

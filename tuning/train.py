@@ -15,6 +15,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -231,103 +232,156 @@ def train(config, out, problem: Problem | None = None, max_iters: int | None = N
         o["iters"] = int(max_iters)
     show = o["progress"] if progress is None else progress
     prob = problem or build_problem(config)
-    obj, spec = prob.obj, prob.obj.spec
-    cont = config.continuation(obj.cfg)
-    okey = _opt_key(o)
-    stage_obj = lambda s: dataclasses.replace(obj, cfg=cont.config(obj.cfg, s)) if cont.enabled else obj
-    est = config.estimator()
-    step, tx = _step_fn(stage_obj(0), okey, est, obj)
-    zo_key = jax.random.PRNGKey(int(config.gradient()["seed"]))
-    exact_f = loss_fn(obj)
-    n_sched = o["iters"]
-    _, sched = make_optimizer(o)
+    obj = prob.obj
+    cont, est, okey = config.continuation(obj.cfg), config.estimator(), _opt_key(o)
+    # the step of a stage: its surrogate's gradient, the exact law's zeroth-order term
+    stage_step = lambda s: _step_fn(dataclasses.replace(obj, cfg=cont.config(obj.cfg, s)) if cont.enabled else obj,
+                                    okey, est, obj)
+    step, tx = stage_step(0)
     dtype = jnp.dtype(obj.cfg.dtype)
-    args = prob.args("train")
-    theta = jnp.asarray(prob.theta0, dtype)
-    opt_state = tx.init(theta)
-    header = _log_header(spec.names, cont)
-    start, rollouts, best_loss, best_theta = 0, 0.0, math.inf, np.asarray(prob.theta0)
-    wall0 = 0.0
+    st = _State(theta=jnp.asarray(prob.theta0, dtype), best_theta=np.asarray(prob.theta0), n_sched=o["iters"])
+    st.opt_state = tx.init(st.theta)
     if resume:
-        ck = load_checkpoint(out / CKPT_FILE, CKPT_KEYS)
-        start = int(ck["iteration"])
-        theta = jnp.asarray(ck["theta"], dtype)
-        leaves, treedef = jax.tree_util.tree_flatten(opt_state)
-        opt_state = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(ck[f"opt_{j}"], dtype=x.dtype) for j, x in enumerate(leaves)])
-        rollouts, best_loss, best_theta = float(ck["rollouts"]), float(ck["best_loss"]), ck["best_theta"]
-        prob = dataclasses.replace(prob, scales=ck["scales"])   # the run's own normalisers
-        args = prob.args("train")
-        cost = {"ratio": float(ck["ratio"]), "measured_ratio": float(ck["measured_ratio"]),
-                "forward_s": float(ck["forward_s"]), "grad_s": float(ck["grad_s"])}
-        wall0 = float(ck["wall_s"])
-        n_sched = int(ck["cont_iters"]) if "cont_iters" in ck else n_sched
+        prob, cost = _resume(st, out / CKPT_FILE, prob, dtype)
     else:
-        cost = grad_cost_ratio(prob, step, theta, opt_state, fixed=float(o["cost_ratio"]))
-    _truncate_log(out / LOG_FILE, start, header)
+        cost = grad_cost_ratio(prob, step, st.theta, st.opt_state, fixed=float(o["cost_ratio"]))
+    _truncate_log(out / LOG_FILE, st.start, _log_header(obj.spec.names, cont))
     B = prob.train.n
     # + the exact re-simulation; with a fixed ratio (which counts the gradient pass alone)
     # + the estimator's zeroth-order and finite-difference forwards (a measured ratio timed them)
     fixed = float(o["cost_ratio"]) > 0
     per_iter = cost["ratio"] * B + (B if cont.enabled else 0) + (est.extra_rollouts(B) if fixed else 0)
-    bar = Progress(o["iters"], "ftibvs-tune grad", "iterations", done=start, enabled=show)
+    zo_key = jax.random.PRNGKey(int(config.gradient()["seed"]))
+    it = _iterate(out, o, st, prob, cost, stage_step, step, cont, est, zo_key, per_iter, show, stop_after)
+    return _result(out, config, prob, st, it + 1 >= o["iters"], per_iter, cost, cont, est)
+
+
+@dataclasses.dataclass
+class _State:
+    """What a run carries from one iteration to the next (what its checkpoint keeps)."""
+    theta: Any
+    best_theta: np.ndarray
+    n_sched: int                  # the iterations the surrogate schedule runs over (the run's own)
+    opt_state: Any = None
+    start: int = 0
+    rollouts: float = 0.0
+    best_loss: float = math.inf
+    wall0: float = 0.0
+
+
+def _resume(st: _State, path: Path, prob: Problem, dtype) -> tuple[Problem, dict]:
+    """Load the checkpoint at ``path`` into ``st``; returns (the problem with the run's own
+    normalisers, the run's rollout cost)."""
+    ck = load_checkpoint(path, CKPT_KEYS)
+    st.start = int(ck["iteration"])
+    st.theta = jnp.asarray(ck["theta"], dtype)
+    leaves, treedef = jax.tree_util.tree_flatten(st.opt_state)
+    st.opt_state = jax.tree_util.tree_unflatten(
+        treedef, [jnp.asarray(ck[f"opt_{j}"], dtype=x.dtype) for j, x in enumerate(leaves)])
+    st.rollouts, st.best_loss, st.best_theta = float(ck["rollouts"]), float(ck["best_loss"]), ck["best_theta"]
+    cost = {"ratio": float(ck["ratio"]), "measured_ratio": float(ck["measured_ratio"]),
+            "forward_s": float(ck["forward_s"]), "grad_s": float(ck["grad_s"])}
+    st.wall0 = float(ck["wall_s"])
+    st.n_sched = int(ck["cont_iters"]) if "cont_iters" in ck else st.n_sched
+    return dataclasses.replace(prob, scales=ck["scales"]), cost
+
+
+def _iterate(out: Path, o: dict, st: _State, prob: Problem, cost: dict, stage_step, step, cont, est, zo_key,
+             per_iter: float, show: bool, stop_after: int | None) -> int:
+    """The iterations from ``st.start``: the optimiser step, its log row, the progress line
+    and the checkpoints (every optimizer.checkpoint_every, at the end and at ``stop_after``);
+    returns the last iteration run."""
+    spec, B = prob.obj.spec, prob.train.n
+    _, sched = make_optimizer(o)
+    exact_f = loss_fn(prob.obj)
+    args = prob.args("train")
+    bar = Progress(o["iters"], "ftibvs-tune grad", "iterations", done=st.start, enabled=show)
     t_start = time.perf_counter()
-    it = start
+    it = st.start
     with open(out / LOG_FILE, "a", newline="") as fh:
         w = csv.writer(fh)
         done_here = 0
-        for it in range(start, o["iters"]):
-            stage = cont.stage_of(it, n_sched)
+        for it in range(st.start, o["iters"]):
+            stage = cont.stage_of(it, st.n_sched)
             if cont.enabled:
-                step, _ = _step_fn(stage_obj(stage), okey, est, obj)     # one compile per stage
+                step, _ = stage_step(stage)                              # one compile per stage
             key = jax.random.key_data(jax.random.fold_in(zo_key, it))    # a pure function of it: resumable
-            new_theta, opt_state, loss, gnorm, finite, nfail, health = step(theta, opt_state, key, *args)
-            nfail, n_nonfinite = int(nfail[0]), int(nfail[1])
-            loss, gnorm = float(loss), float(gnorm)
-            health = {k: float(v) for k, v in health.items()}
-            warn = gradient_warning(health, gnorm, robust=est.name in ("clip", "normalise"))
-            extra = []
-            if cont.enabled:                                    # the exact law decides what counts
-                le, info_e = exact_f(theta, *args)
-                extra = [f"{loss:.10g}", stage] + [f"{cont.values(stage)[k]:.6g}" for k, _, _ in cont.anneal]
-                loss, nfail = float(le), int(info_e["n_fail"])
-                n_nonfinite = int(np.sum(np.asarray(info_e["nonfinite"])))
-            rollouts += per_iter
-            if loss < best_loss:
-                best_loss, best_theta = loss, np.asarray(theta)
-            vals = spec.values(theta)
-            wall = wall0 + time.perf_counter() - t_start
-            w.writerow([it, f"{loss:.10g}", f"{gnorm:.6g}", int(bool(finite)), nfail, f"{nfail / B:.6g}", n_nonfinite,
-                        f"{float(sched(it)):.6g}", f"{rollouts:.1f}", f"{wall:.3f}"] + [f"{vals[n]:.10g}" for n in spec.names] + extra
-                       + [f"{health[k]:.6g}" for k in HEALTH_KEYS] + [warn or ""])
+            r = _step_once(step, st, key, args, cont, stage, exact_f, est)
+            st.rollouts += per_iter
+            if r["loss"] < st.best_loss:
+                st.best_loss, st.best_theta = r["loss"], np.asarray(st.theta)
+            wall = st.wall0 + time.perf_counter() - t_start
+            w.writerow(_log_row(it, r, st, spec, sched(it), B, wall))
             fh.flush()
-            theta = new_theta
-            bar.update(1, f"loss {loss:.5g} best {best_loss:.5g} |g| {gnorm:.3g} fail {nfail}/{B}"
-                       + (" [gradient warning: see log.csv]" if warn else ""))
-            if warn and show:
-                print(f"ftibvs-tune: iteration {it}: {warn}", file=sys.stderr, flush=True)
+            st.theta = r["theta"]
+            bar.update(1, f"loss {r['loss']:.5g} best {st.best_loss:.5g} |g| {r['gnorm']:.3g} fail {r['nfail']}/{B}"
+                       + (" [gradient warning: see log.csv]" if r["warn"] else ""))
+            if r["warn"] and show:
+                print(f"ftibvs-tune: iteration {it}: {r['warn']}", file=sys.stderr, flush=True)
             done_here += 1
-            last = it + 1 == o["iters"]
-            if (it + 1) % o["checkpoint_every"] == 0 or last or (stop_after and done_here >= stop_after):
-                leaves = jax.tree_util.tree_leaves(opt_state)
-                save_checkpoint(out / CKPT_FILE, iteration=it + 1, theta=np.asarray(theta), rollouts=rollouts,
-                                best_loss=best_loss, best_theta=best_theta, scales=prob.scales,
-                                wall_s=wall, cont_iters=n_sched, **{k: cost[k] for k in ("ratio", "measured_ratio", "forward_s", "grad_s")},
-                                **{f"opt_{j}": np.asarray(x) for j, x in enumerate(leaves)})
-            if stop_after and done_here >= stop_after:
+            stop = bool(stop_after and done_here >= stop_after)
+            if (it + 1) % o["checkpoint_every"] == 0 or it + 1 == o["iters"] or stop:
+                _save_state(out / CKPT_FILE, it + 1, st, prob.scales, cost, wall)
+            if stop:
                 break
-    finished = it + 1 >= o["iters"]
-    # the last iterate's loss (one more forward: counted)
+    return it
+
+
+def _step_once(step, st: _State, key, args, cont, stage: int, exact_f, est) -> dict:
+    """One optimiser step at ``st.theta`` (``st.opt_state`` advanced): the next iterate and
+    the loss, |g|, failures, gradient health and warning of this one. With a surrogate the
+    exact law decides what counts: its loss and failures (the surrogate's loss and the
+    stage's values in ``extra``, log columns)."""
+    new_theta, st.opt_state, loss, gnorm, finite, nfail, health = step(st.theta, st.opt_state, key, *args)
+    nfail, n_nonfinite = int(nfail[0]), int(nfail[1])
+    loss, gnorm = float(loss), float(gnorm)
+    health = {k: float(v) for k, v in health.items()}
+    warn = gradient_warning(health, gnorm, robust=est.name in ("clip", "normalise"))
+    extra = []
+    if cont.enabled:
+        le, info_e = exact_f(st.theta, *args)
+        extra = [f"{loss:.10g}", stage] + [f"{cont.values(stage)[k]:.6g}" for k, _, _ in cont.anneal]
+        loss, nfail = float(le), int(info_e["n_fail"])
+        n_nonfinite = int(np.sum(np.asarray(info_e["nonfinite"])))
+    return {"theta": new_theta, "loss": loss, "gnorm": gnorm, "finite": finite, "nfail": nfail,
+            "n_nonfinite": n_nonfinite, "health": health, "warn": warn, "extra": extra}
+
+
+def _log_row(it: int, r: dict, st: _State, spec, lr, B: int, wall: float) -> list:
+    """The log.csv row of iteration ``it`` (``_log_header``'s columns): the step ``r`` of
+    ``_step_once`` at the iterate ``st.theta``, the learning rate ``lr``, the counted rollouts."""
+    vals = spec.values(st.theta)
+    return ([it, f"{r['loss']:.10g}", f"{r['gnorm']:.6g}", int(bool(r["finite"])), r["nfail"], f"{r['nfail'] / B:.6g}",
+             r["n_nonfinite"], f"{float(lr):.6g}", f"{st.rollouts:.1f}", f"{wall:.3f}"]
+            + [f"{vals[n]:.10g}" for n in spec.names] + r["extra"]
+            + [f"{r['health'][k]:.6g}" for k in HEALTH_KEYS] + [r["warn"] or ""])
+
+
+def _save_state(path: Path, iteration: int, st: _State, scales, cost: dict, wall: float) -> None:
+    """The checkpoint after ``iteration`` iterations (``CKPT_KEYS``, cont_iters, opt_0, ...)."""
+    leaves = jax.tree_util.tree_leaves(st.opt_state)
+    save_checkpoint(path, iteration=iteration, theta=np.asarray(st.theta), rollouts=st.rollouts,
+                    best_loss=st.best_loss, best_theta=st.best_theta, scales=scales,
+                    wall_s=wall, cont_iters=st.n_sched, **{k: cost[k] for k in ("ratio", "measured_ratio", "forward_s", "grad_s")},
+                    **{f"opt_{j}": np.asarray(x) for j, x in enumerate(leaves)})
+
+
+def _result(out: Path, config, prob: Problem, st: _State, finished: bool, per_iter: float, cost: dict, cont,
+            est) -> dict:
+    """``train``'s result; a finished run also recounts its last iterate's loss (one more
+    counted forward) and writes tuned.json."""
+    spec, B = prob.obj.spec, prob.train.n
+    best_loss, best_theta = st.best_loss, st.best_theta
     if finished:
-        lf, _ = prob.loss(theta)
+        lf, _ = prob.loss(st.theta)
         if float(lf) < best_loss:
-            best_loss, best_theta = float(lf), np.asarray(theta)
+            best_loss, best_theta = float(lf), np.asarray(st.theta)
     hist = read_log(out / LOG_FILE)
     res = {"finished": finished, "best_theta": np.asarray(best_theta), "best_loss": best_loss,
            "best_gains": spec.values(best_theta), "initial_gains": spec.values(prob.theta0),
-           "rollouts": rollouts + (B if finished else 0), "rollouts_per_iter": per_iter, "cost": cost,
+           "rollouts": st.rollouts + (B if finished else 0), "rollouts_per_iter": per_iter, "cost": cost,
            "history": hist, "problem": prob, "surrogate": cont.describe(), "estimator": est.describe(),
-           "training_mode": cont.config(obj.cfg, 0).training}
+           "training_mode": cont.config(prob.obj.cfg, 0).training}
     if finished:
         atomic_write(out / "tuned.json", json.dumps({
             "name": config.name, "best_loss": best_loss, "initial_loss": float(hist["loss"][0]) if len(hist["loss"]) else None,

@@ -221,49 +221,19 @@ class SweepPlan:
         spec, f, cfg = self.spec, self.spec.obstacle_field, self.cfg
         idx = np.asarray(idx, np.int64)
         R = idx.size
-        leaves = broadcast_scenario(self.base, R)
-        if f is not None:
-            N = int(f["count"])
-            N0 = self.base.n_obstacles if f.get("mode", "replace") == "add" else 0
-            C = np.zeros((R, N0 + N, 2))
-            Rr = np.ones((R, N0 + N))
-            if N0:
-                C[:, :N0], Rr[:, :N0] = leaves[("obstacles", "centers")], leaves[("obstacles", "radii")]
-            leaves[("obstacles", "centers")], leaves[("obstacles", "radii")] = C, Rr
+        leaves = _with_field_slots(broadcast_scenario(self.base, R), f, self.base.n_obstacles)
         static = self.static_columns(idx)
         params = {}
         pending = np.arange(R)            # positions in idx still to draw
         rejected: dict[str, int] = {}
         attempts = 0
-        cal_target = "camera_model" if (spec.calibration or {}).get("target", "model") == "model" else "camera"
         while pending.size and attempts < (spec.max_attempts if spec.on_invalid == "resample" else 1):
             key = jax.random.fold_in(self.root, attempts)
             attempts += 1
             rows = idx[pending]
             vals = sample_columns(self.entries, rows, key, only={n for n, _, _ in self.entries} - set(static))
             vals.update({k: v[pending] for k, v in static.items()})
-            new = {k: v[pending].copy() for k, v in leaves.items()}
-            for e in self.vary:
-                e.apply(new, vals[e.name])
-            for k in ACT_KEYS:
-                if f"actuator.{k}" in vals:
-                    new[("robots", k)][...] = vals[f"actuator.{k}"]
-            for k in NOISE_KEYS:
-                if f"noise.{k}" in vals:
-                    new[("noise", k)][...] = vals[f"noise.{k}"]
-            # calibration: relative errors of the focal scalings, pixel offsets of the principal point
-            nominal = {k: new[("camera_model", k)] for k in SHAPES["camera"]}
-            for k in ("a_m", "a_n"):
-                rel = np.ones(rows.size)
-                if "calibration.focal" in vals:
-                    rel = rel * (1.0 + vals["calibration.focal"])
-                if f"calibration.{k}" in vals:
-                    rel = rel * (1.0 + vals[f"calibration.{k}"])
-                if spec.calibration:
-                    new[(cal_target, k)] = nominal[k] * rel
-            for k in ("m0", "n0"):
-                if f"calibration.{k}" in vals:
-                    new[(cal_target, k)] = nominal[k] + vals[f"calibration.{k}"]
+            new = self._drawn_leaves({k: v[pending].copy() for k, v in leaves.items()}, vals, rows.size)
             why = np.full(rows.size, "", dtype=object)
             if f is not None:
                 N = int(f["count"])
@@ -286,31 +256,86 @@ class SweepPlan:
                 col[pending[keep]] = v[keep]
             pending = pending[~keep]
         if pending.size:
-            top = ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items(), key=lambda kv: -kv[1]))
-            what = "obstacle field" if f is not None else "scenario distribution"
-            raise ValueError(f"impossible {what}: {pending.size} of {R} scenarios (e.g. scenario {int(idx[pending[0]])}) "
-                             f"still invalid after {attempts} attempts (max_attempts); rejections by reason: {top}. "
-                             + ("Relax obstacle_field.clearance/separation, widen offset/region or lower count."
-                                if f is not None else "Narrow the distributions."))
-        table = {}
-        for name, v in params.items():
-            flat = v.reshape(R, -1)
-            for j, col in enumerate(columns_of(name, v.shape[1:])):
-                table[col] = np.ascontiguousarray(flat[:, j])
-        if f is not None:
-            C, Rr = leaves[("obstacles", "centers")], leaves[("obstacles", "radii")]
-            for j in range(C.shape[1]):
-                table[f"obstacles.centers[{j},0]"] = C[:, j, 0].copy()
-                table[f"obstacles.centers[{j},1]"] = C[:, j, 1].copy()
-                table[f"obstacles.radii[{j}]"] = Rr[:, j].copy()
+            raise ValueError(_impossible(f, pending.size, R, int(idx[pending[0]]), attempts, rejected))
         report = {"attempts": attempts, "rejected": rejected,
                   "resampled": int(sum(rejected.values())) if spec.on_invalid == "resample" else 0,
                   "invalid_kept": int(sum(rejected.values())) if spec.on_invalid == "keep" else 0}
-        return leaves, table, self.keys(idx), report
+        return leaves, _param_table(params, leaves, f, R), self.keys(idx), report
+
+    def _drawn_leaves(self, new: dict, vals: dict, n_rows: int) -> dict:
+        """``new`` (leaves of the rows being drawn) with the drawn columns ``vals`` written in:
+        the [vary] entries, actuator limits, sensor noise and the calibration errors (relative
+        errors of the focal scalings, pixel offsets of the principal point)."""
+        spec = self.spec
+        for e in self.vary:
+            e.apply(new, vals[e.name])
+        for k in ACT_KEYS:
+            if f"actuator.{k}" in vals:
+                new[("robots", k)][...] = vals[f"actuator.{k}"]
+        for k in NOISE_KEYS:
+            if f"noise.{k}" in vals:
+                new[("noise", k)][...] = vals[f"noise.{k}"]
+        cal_target = "camera_model" if (spec.calibration or {}).get("target", "model") == "model" else "camera"
+        nominal = {k: new[("camera_model", k)] for k in SHAPES["camera"]}
+        for k in ("a_m", "a_n"):
+            rel = np.ones(n_rows)
+            if "calibration.focal" in vals:
+                rel = rel * (1.0 + vals["calibration.focal"])
+            if f"calibration.{k}" in vals:
+                rel = rel * (1.0 + vals[f"calibration.{k}"])
+            if spec.calibration:
+                new[(cal_target, k)] = nominal[k] * rel
+        for k in ("m0", "n0"):
+            if f"calibration.{k}" in vals:
+                new[(cal_target, k)] = nominal[k] + vals[f"calibration.{k}"]
+        return new
 
     def keys(self, idx) -> np.ndarray:
         """uint32 [R, 2]: the noise key of every scenario, fold_in(noise stream, i)."""
         return row_keys(path_key(self.root, "noise"), np.asarray(idx, np.int64))
+
+
+def _with_field_slots(leaves: dict, f: dict | None, n_base: int) -> dict:
+    """``leaves`` with the obstacle arrays sized for an ``[obstacle_field]``: its ``count``
+    new slots, after the base scenario's obstacles with ``mode = "add"``."""
+    if f is None:
+        return leaves
+    R = leaves[("obstacles", "radii")].shape[0]
+    N = int(f["count"])
+    N0 = n_base if f.get("mode", "replace") == "add" else 0
+    C = np.zeros((R, N0 + N, 2))
+    Rr = np.ones((R, N0 + N))
+    if N0:
+        C[:, :N0], Rr[:, :N0] = leaves[("obstacles", "centers")], leaves[("obstacles", "radii")]
+    leaves[("obstacles", "centers")], leaves[("obstacles", "radii")] = C, Rr
+    return leaves
+
+
+def _impossible(f: dict | None, n_bad: int, R: int, first: int, attempts: int, rejected: dict) -> str:
+    """The message of a draw that stays invalid after max_attempts, with the rejections by reason."""
+    top = ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items(), key=lambda kv: -kv[1]))
+    what = "obstacle field" if f is not None else "scenario distribution"
+    return (f"impossible {what}: {n_bad} of {R} scenarios (e.g. scenario {first}) "
+            f"still invalid after {attempts} attempts (max_attempts); rejections by reason: {top}. "
+            + ("Relax obstacle_field.clearance/separation, widen offset/region or lower count."
+               if f is not None else "Narrow the distributions."))
+
+
+def _param_table(params: dict, leaves: dict, f: dict | None, R: int) -> dict:
+    """{column: [R]}: the drawn columns (one per element of a vector value) and, with an
+    ``[obstacle_field]``, every obstacle's centre and radius."""
+    table = {}
+    for name, v in params.items():
+        flat = v.reshape(R, -1)
+        for j, col in enumerate(columns_of(name, v.shape[1:])):
+            table[col] = np.ascontiguousarray(flat[:, j])
+    if f is not None:
+        C, Rr = leaves[("obstacles", "centers")], leaves[("obstacles", "radii")]
+        for j in range(C.shape[1]):
+            table[f"obstacles.centers[{j},0]"] = C[:, j, 0].copy()
+            table[f"obstacles.centers[{j},1]"] = C[:, j, 1].copy()
+            table[f"obstacles.radii[{j}]"] = Rr[:, j].copy()
+    return table
 
 
 def merge_reports(reports, n: int) -> dict:

@@ -20,9 +20,10 @@ import sys
 from pathlib import Path
 
 
-def main(argv=None) -> int:
-    from ftibvs_jax.plotting import add_figure_args, use_figure_args  # --format, --dpi
-    from ftibvs_jax.study import add_version, run_main, shipped_names
+def _parser() -> argparse.ArgumentParser:
+    """The arguments of ``ftibvs-sweep``."""
+    from ftibvs_jax.plotting import add_figure_args  # --format, --dpi
+    from ftibvs_jax.study import add_version, shipped_names
     ap = argparse.ArgumentParser(prog="ftibvs-sweep", description=__doc__.splitlines()[0])
     add_version(ap)
     ap.add_argument("spec", help="spec TOML path, or a shipped spec name: "
@@ -47,7 +48,13 @@ def main(argv=None) -> int:
     ap.add_argument("--controllers", default=None,
                     help="comma-separated controller names to compare (one sub-sweep each in OUT/<name>); "
                          "default: the spec's `controllers` list, if any")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    from ftibvs_jax.plotting import use_figure_args  # --format, --dpi
+    from ftibvs_jax.study import run_main
+    a = _parser().parse_args(argv)
     use_figure_args(a)
     from ftibvs_jax import checks
 

@@ -219,6 +219,28 @@ def load_spec(path_or_dict, overrides: dict | None = None) -> SweepSpec:
 
 
 def _parse_spec(d: dict, source) -> SweepSpec:
+    spec = SweepSpec(source=source, **_top_keys(d, source))
+    # eager checks of everything against the base scenario
+    sc, cfg, _ = spec.load_base()
+    spec.make_controller()
+    if "record_every" in spec.sim and spec.sim["record_every"] != 0:
+        raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
+    check_support(vary_entries(spec.vary, sc), sc, cfg)   # bad draws refused here, not redrawn
+    _check_perturbations(spec, cfg)
+    if spec.obstacle_field is not None:
+        _check_field(spec.obstacle_field, cfg)
+    if spec.recheck is not None:
+        r = spec.recheck
+        check_keys("[recheck]", r, RECHECK_KEYS)
+        checks.boolean("recheck.float64", r.get("float64", False))
+        checks.number("recheck.delta", r.get("delta", 0.2), lo=0, unit="normalised margin")
+        checks.choice("recheck.failures", r.get("failures", "ambiguous"), ("ambiguous", "all"))
+    return spec
+
+
+def _top_keys(d: dict, source) -> dict:
+    """The spec's top-level keys, checked (types, counts, seed, modes, the controllers) before
+    anything is loaded; ``name`` defaults to the spec file's stem."""
     checks.table("the sweep spec", d)
     check_keys("the sweep spec", d, TOP_KEYS)
     if "base" not in d:
@@ -250,13 +272,12 @@ def _parse_spec(d: dict, source) -> SweepSpec:
             baselines.get(checks.text(f"controllers[{i}]", c))
         except ValueError as exc:
             raise ValueError(f"controllers[{i}]: {exc}") from None
-    spec = SweepSpec(source=source, **kw)
-    # eager checks of everything against the base scenario
-    sc, cfg, _ = spec.load_base()
-    spec.make_controller()
-    if "record_every" in spec.sim and spec.sim["record_every"] != 0:
-        raise ValueError("[sim].record_every: sweeps run metrics-only (record_every = 0)")
-    check_support(vary_entries(spec.vary, sc), sc, cfg)   # bad draws refused here, not redrawn
+    return kw
+
+
+def _check_perturbations(spec: SweepSpec, cfg) -> None:
+    """The ``[calibration]``, ``[noise]``, ``[actuator]`` and ``[control]`` tables against the
+    base scenario's config: keys, distributions and the range of every draw."""
     if spec.calibration is not None:
         check_keys("[calibration]", spec.calibration, CAL_KEYS)
         checks.choice("calibration.target", spec.calibration.get("target", "model"), ("model", "plant"))
@@ -292,15 +313,6 @@ def _parse_spec(d: dict, source) -> SweepSpec:
             if k == "delay" and not (np.all(vals >= 0) and np.all(vals == np.round(vals))):
                 raise ValueError(f"control.delay values must be whole numbers >= 0 (periods), got {vals.tolist()}")
         control_configs(spec, cfg)            # every group's SimConfig: ValueError for a bad one
-    if spec.obstacle_field is not None:
-        _check_field(spec.obstacle_field, cfg)
-    if spec.recheck is not None:
-        r = spec.recheck
-        check_keys("[recheck]", r, RECHECK_KEYS)
-        checks.boolean("recheck.float64", r.get("float64", False))
-        checks.number("recheck.delta", r.get("delta", 0.2), lo=0, unit="normalised margin")
-        checks.choice("recheck.failures", r.get("failures", "ambiguous"), ("ambiguous", "all"))
-    return spec
 
 
 def _check_field(f: dict, cfg):

@@ -3,7 +3,7 @@ checked (the core's ``fj.check_batch`` and Assumption 1 for obstacle fields) and
 where invalid, grouped by static SimConfig.
 
 ``SweepPlan`` samples any set of scenario indices on its own (every draw of scenario i
-depends on the seed and i only, sweeps/sampling.py): the runner samples one chunk at a
+depends on the seed and i only, sweeps/streams.py): the runner samples one chunk at a
 time (memory bounded by the chunk size, whatever n), and ``build_sweep`` (all n at once)
 gives the same scenarios. The static columns (control period, delay) are drawn once per
 scenario and kept when it is redrawn, so the groups are known before any sampling.

@@ -40,7 +40,7 @@ _SECONDS = {
     "test_numba_step.py": 10, "test_animate.py": 10, "test_reliability_studies.py": 9,
     "test_core_equations.py": 8, "test_continuation.py": 8, "test_workflow.py": 7, "test_sweeps_controllers.py": 6, "test_assumption1_all.py": 14, "test_tables.py": 4,
     "test_hostile_files.py": 12, "test_config_properties.py": 6, "test_hostile_configs.py": 5,
-    "test_named_metrics.py": 2, "test_config_groups.py": 1,
+    "test_named_metrics.py": 2, "test_config_groups.py": 1, "test_sizes.py": 1,
 }
 
 

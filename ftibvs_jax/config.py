@@ -151,6 +151,12 @@ class SimConfig:
     implausible: tuple = ()
 
     def __post_init__(self):
+        self._normalise()
+        self._check_options()
+        self._check_time_grid()
+
+    def _normalise(self):
+        """Each field checked for its type and range, and normalised to its Python type."""
         # SimConfig is static (not a pytree), so eager checks here are safe. Values are
         # normalised to their Python type (np.float64 -> float, np.int64 -> int) so that a
         # config read from a file, built in code or replaced compares and hashes equal.
@@ -173,6 +179,9 @@ class SimConfig:
             raise ValueError(f"sim.implausible must be a list of field names from {sorted(PLAUSIBLE)} "
                              f"(fields whose plausibility range is not checked), got {_short(imp)}")
         _set(self, "implausible", tuple(sorted(set(imp))))
+
+    def _check_options(self):
+        """The control-law options and the combinations they allow."""
         for name, allowed in (("selection", SELECTIONS), ("line0", LINE0), ("dtype", DTYPES)):
             v = getattr(self, name)
             if not isinstance(v, str) or v not in allowed:
@@ -187,6 +196,9 @@ class SimConfig:
         if self.training and self.continuous:
             raise ValueError("sim.training = true (the unfrozen training rollout) runs the sampled-data loop: "
                              "set sim.continuous = false")
+
+    def _check_time_grid(self):
+        """The time grid: the control period, dt, the horizon and what they allow."""
         lo, hi = CONTROL_PERIOD_RANGE
         if not lo <= self.control_period <= hi:
             raise ValueError(f"sim.control_period must lie in [{lo:g}, {hi:g}] s (1 Hz to 10 kHz), "

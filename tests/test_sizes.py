@@ -8,10 +8,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("ftibvs_jax", "sweeps", "tuning", "falsify")
 MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 80
-# known to be longer (each still one reader's unit, or left to split): file:function
-LONG = {"ftibvs_jax/step.py:step", "falsify/cli.py:run", "tuning/config.py:_check", "falsify/config.py:_load",
-        "ftibvs_jax/validation.py:_checks", "ftibvs_jax/config.py:__post_init__", "tuning/cli.py:run",
-        "falsify/methods.py:mala_search"}
+# known to be longer (each still one reader's unit, or left to split): file:function. An entry
+# that is no longer long fails the test, so the list only shrinks.
+LONG = {"ftibvs_jax/step.py:step", "falsify/cli.py:run", "falsify/config.py:_load",
+        "ftibvs_jax/validation.py:_checks", "falsify/methods.py:mala_search"}
 
 
 def _files(root: Path = ROOT):
@@ -39,6 +39,7 @@ def test_modules_and_functions_stay_small():
     assert big == {}, f"modules over {MAX_MODULE_LINES} lines: {big}"
     new = {k: v for k, v in long.items() if k not in LONG}
     assert new == {}, f"functions over {MAX_FUNCTION_LINES} lines (split them where a reader would stop): {new}"
+    assert LONG <= set(long), f"no longer long (remove from LONG): {sorted(LONG - set(long))}"
     assert len(_files()) > 60
 
 

@@ -116,7 +116,6 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
     ``log``: where the one-line notes go (resumed run, reused CMA-ES run); default stderr."""
     import jax
     jax.config.update("jax_enable_x64", True)
-    from .cmaes import run_cmaes
     from .evaluate import compare, evaluate, format_tables, write_figures, write_tuned_scenarios
     from ftibvs_jax.study import atomic_write, provenance
 
@@ -134,29 +133,12 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
             log(note)
     prob = build_problem(config)
     res = train(config, out, problem=prob, max_iters=iters, progress=progress)
-    c = config.cmaes()
-    use_cma = c["enabled"] if cmaes is None else cmaes
-    cma = None
-    if use_cma:
-        from .cmaes import load_cmaes
-        budget = c["budget_factor"] * res["rollouts"]
-        cma = load_cmaes(out)   # a finished CMA-ES run of this folder (same config) is reused
-        if cma is not None and abs(cma["budget_rollouts"] - budget) > 1e-6 * budget:
-            cma = None
-        if cma is not None:
-            cma["best_gains"] = prob.obj.spec.values(cma["best_theta"])
-            log(f"ftibvs-tune: reusing the finished CMA-ES run in {out} ({float(cma.get('rollouts', 0.0)):.0f} rollouts)")
-    if use_cma and cma is None:
-        cma = run_cmaes(prob, budget, c["sigma0"], c["popsize"], c["seed"],
-                        out, progress, c["max_generations"])
+    use_cma = config.cmaes()["enabled"] if cmaes is None else cmaes
+    cma = _cmaes_baseline(config, out, prob, res, progress, log) if use_cma else None
     # "initial": the gains of the training base scenario (the paper's for a shipped one)
     thetas = {"initial": prob.theta0, "gradient": res["best_theta"]}
     if cma is not None:
         thetas["cma-es"] = cma["best_theta"]
-        atomic_write(out / "tuned_cmaes.json", json.dumps({
-            "name": config.name, "method": "cma-es", "best_loss": cma.get("best_loss"), "gains": cma["best_gains"],
-            "initial_gains": res["initial_gains"], "theta": np.asarray(cma["best_theta"]).tolist(),
-            "rollouts": cma.get("rollouts")}, indent=1, default=float))
     scen = write_tuned_scenarios(out, config, res["best_gains"], "gradient", res["best_loss"])
     tables = evaluate(prob, thetas)
     cmp = compare(res["history"], cma)
@@ -169,6 +151,39 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
               "cmaes_popsize": cma["popsize"] if cma else None,
               "provenance": provenance(config=config.raw, seeds=seeds_of(config))}
     atomic_write(out / "results.json", json.dumps(result, indent=1, default=float))
+    md = _results_md(config, prob, res, cma, scen) + [format_compare(cmp), format_tables(tables)]
+    atomic_write(out / "results.md", "\n".join(md))
+    if figures:
+        write_figures(out, prob, thetas, res["history"], cma["history"] if cma else None)
+    return result
+
+
+def _cmaes_baseline(config, out: Path, prob, res: dict, progress, log) -> dict:
+    """The CMA-ES baseline at ``budget_factor`` x the gradient's rollouts: a finished run of
+    this folder with the same budget is reused, else it runs; writes tuned_cmaes.json."""
+    from ftibvs_jax.study import atomic_write
+
+    from .cmaes import load_cmaes, run_cmaes
+    c = config.cmaes()
+    budget = c["budget_factor"] * res["rollouts"]
+    cma = load_cmaes(out)   # a finished CMA-ES run of this folder (same config) is reused
+    if cma is not None and abs(cma["budget_rollouts"] - budget) > 1e-6 * budget:
+        cma = None
+    if cma is not None:
+        cma["best_gains"] = prob.obj.spec.values(cma["best_theta"])
+        log(f"ftibvs-tune: reusing the finished CMA-ES run in {out} ({float(cma.get('rollouts', 0.0)):.0f} rollouts)")
+    else:
+        cma = run_cmaes(prob, budget, c["sigma0"], c["popsize"], c["seed"], out, progress, c["max_generations"])
+    atomic_write(out / "tuned_cmaes.json", json.dumps({
+        "name": config.name, "method": "cma-es", "best_loss": cma.get("best_loss"), "gains": cma["best_gains"],
+        "initial_gains": res["initial_gains"], "theta": np.asarray(cma["best_theta"]).tolist(),
+        "rollouts": cma.get("rollouts")}, indent=1, default=float))
+    return cma
+
+
+def _results_md(config, prob, res: dict, cma, scen) -> list:
+    """results.md's head: the gains table, what "initial" is, the cost of a gradient step
+    and how the gradient gains were found."""
     md = [f"# {config.name}\n", config.raw.get("description", ""), "\n**gains**\n",
           "| parameter | initial | gradient |" + (" CMA-ES |" if cma else ""),
           "|---|---|---|" + ("---|" if cma else "")]
@@ -190,12 +205,7 @@ def run(config, out, iters=None, cmaes=None, progress=True, figures=True, log=No
               + (" (training mode: unfrozen rollouts, total law, smooth failure term)"
                  if res["training_mode"] else "")
               + ". Every reported loss, failure and the best iterate are the exact law's.\n")
-    md.append(format_compare(cmp))
-    md.append(format_tables(tables))
-    atomic_write(out / "results.md", "\n".join(md))
-    if figures:
-        write_figures(out, prob, thetas, res["history"], cma["history"] if cma else None)
-    return result
+    return md
 
 
 def _bases_text(config) -> str:

@@ -111,7 +111,35 @@ def _check(raw: dict, source) -> TuneConfig:
     for k in TOP_KEYS - {"name", "description"}:
         if k in raw:
             checks.table(k, raw[k])
-    # scenario paths relative to the config file
+    _resolve_scenarios(raw, source)
+    cfg = TuneConfig(name=str(raw.get("name", Path(source).stem if source else "tune")), raw=raw, source=source)
+    check_keys("[params]", raw["params"], PARAM_KEYS)
+    _check_params(raw["params"])
+    _check_optimizer(cfg)
+    _check_cmaes(cfg)
+    _check_paper(raw)
+    cfg.continuation()                     # [surrogate] / [continuation] (ftibvs_jax.continuation)
+    _check_objective(raw)
+    for k in ("train", "heldout"):
+        if k in raw and "scenarios" in raw[k]:
+            check_keys(f"[{k}] (a fixed list)", raw[k], SET_KEYS_FIXED)
+            if "assumption1" in raw[k]:
+                from ftibvs_jax.assumption1 import check_mode
+                check_mode(raw[k]["assumption1"], f"{k}.assumption1")
+            for key in ("n", "seed"):
+                if key in raw[k]:
+                    checks.integer(f"{k}.{key}", raw[k][key], lo=0 if key == "seed" else 1,
+                                   hi=checks.SEED_MAX if key == "seed" else 2 ** 32)
+    _check_sets(raw)
+    # the parameterisation against the base gains (names, bounds vs the initial value)
+    sc, _ = _base_scenario(cfg)
+    pr = raw["params"]
+    make_spec(pr.get("tune"), sc.gains, pr.get("transform", "log"), pr.get("bounds"))
+    return cfg
+
+
+def _resolve_scenarios(raw: dict, source):
+    """The [train]/[heldout]/[paper] tables checked and their scenario paths made relative to the config file."""
     for k in ("train", "heldout", "paper"):
         t = raw.get(k)
         if t is None:
@@ -125,9 +153,10 @@ def _check(raw: dict, source) -> TuneConfig:
                 raise ValueError(f"{k}.scenarios must be a list of scenario names or paths, got "
                                  f"{checks.short(t['scenarios'])}")
             t["scenarios"] = [resolve_path(s, source, f"{k}.scenarios[{i}]") for i, s in enumerate(t["scenarios"])]
-    cfg = TuneConfig(name=str(raw.get("name", Path(source).stem if source else "tune")), raw=raw, source=source)
-    check_keys("[params]", raw["params"], PARAM_KEYS)
-    _check_params(raw["params"])
+
+
+def _check_optimizer(cfg):
+    """[optimizer]: names, rates, counts and the gradient options."""
     o = cfg.optimizer()
     check_keys("[optimizer]", o, OPT_KEYS)
     if o["name"] not in OPTIMIZERS:
@@ -148,6 +177,10 @@ def _check(raw: dict, source) -> TuneConfig:
     _check_gradient(cfg)
     if not isinstance(o["progress"], bool):
         raise ValueError(f"optimizer.progress must be true or false, got {o['progress']!r}")
+
+
+def _check_cmaes(cfg):
+    """[cmaes]: the baseline's switch, step size, budget, population, seed and generations."""
     c = cfg.cmaes()
     check_keys("[cmaes]", c, CMA_KEYS)
     if not isinstance(c["enabled"], bool):
@@ -159,38 +192,30 @@ def _check(raw: dict, source) -> TuneConfig:
         raise ValueError("cmaes.popsize must be 0 (pycma's default 4 + 3 ln D) or >= 2, got 1")
     checks.seed("cmaes.seed", c["seed"])
     check_number("cmaes.max_generations", c["max_generations"], lo=1, integer=True)
-    if "paper" in raw:
-        check_keys("[paper]", raw["paper"], PAPER_KEYS)
-        sim = raw["paper"].get("sim", {})
-        for i, nm in enumerate(raw["paper"].get("scenarios", [])):    # as evaluate._paper_sets reads them
-            _, scfg = _load_scenario(f"paper.scenarios[{i}]", nm)
-            try:
-                scfg.replace(**sim).replace(record_every=0, checkpoint=False)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"[paper.sim] (with paper.scenarios[{i}] = {nm!r}): {exc}") from None
-    cfg.continuation()                     # [surrogate] / [continuation] (ftibvs_jax.continuation)
+
+
+def _check_paper(raw: dict):
+    """[paper]: each scenario loads and takes [paper.sim] as evaluate._paper_sets reads them."""
+    if "paper" not in raw:
+        return
+    check_keys("[paper]", raw["paper"], PAPER_KEYS)
+    sim = raw["paper"].get("sim", {})
+    for i, nm in enumerate(raw["paper"].get("scenarios", [])):    # as evaluate._paper_sets reads them
+        _, scfg = _load_scenario(f"paper.scenarios[{i}]", nm)
+        try:
+            scfg.replace(**sim).replace(record_every=0, checkpoint=False)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"[paper.sim] (with paper.scenarios[{i}] = {nm!r}): {exc}") from None
+
+
+def _check_objective(raw: dict):
+    """[objective]: normalise and the term weights."""
     obj = dict(raw["objective"])
     normalise = checks.boolean("objective.normalise", obj.pop("normalise", True))
     check_keys("[objective]", obj, WEIGHT_KEYS)
     for k, v in obj.items():
         checks.number(f"objective.{k}", v, lo=0.0, hi=1e9, note=" (a weight of a normalised term)")
     make_weights(obj, normalise)
-    for k in ("train", "heldout"):
-        if k in raw and "scenarios" in raw[k]:
-            check_keys(f"[{k}] (a fixed list)", raw[k], SET_KEYS_FIXED)
-            if "assumption1" in raw[k]:
-                from ftibvs_jax.assumption1 import check_mode
-                check_mode(raw[k]["assumption1"], f"{k}.assumption1")
-            for key in ("n", "seed"):
-                if key in raw[k]:
-                    checks.integer(f"{k}.{key}", raw[k][key], lo=0 if key == "seed" else 1,
-                                   hi=checks.SEED_MAX if key == "seed" else 2 ** 32)
-    _check_sets(raw)
-    # the parameterisation against the base gains (names, bounds vs the initial value)
-    sc, _ = _base_scenario(cfg)
-    pr = raw["params"]
-    make_spec(pr.get("tune"), sc.gains, pr.get("transform", "log"), pr.get("bounds"))
-    return cfg
 
 
 def _check_params(pr: dict):

@@ -27,7 +27,7 @@ commands. A falsification does not resume: Ctrl-C prints the command that reruns
 `ftibvs-falsify CONFIG --estimate --out DIR` instead estimates the failure probability of
 the base scenario's gains (``--gain NAME=VALUE`` overrides one) over the valid box by
 cross-entropy importance sampling (``falsify.estimate``; ``--n-final``, ``--n-level``,
-``--levels``, ``--rho``), with ``--mc N`` plain Monte-Carlo samples beside it, and writes
+``--levels``, ``--rho``, ``--proposal``), with ``--mc N`` plain Monte-Carlo samples beside it, and writes
 DIR/estimate.json (and run.json, kind "falsify-estimate"); it prints one line: the
 estimate, its 95 % interval and the rollouts spent.
 """
@@ -267,7 +267,7 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gall
 
 
 def run_estimate(prob, out_dir, n_final=2048, n_level=1024, levels=6, rho=0.1, mc=0, gains=None,
-                 defensive=0.1, log=print, config=None) -> dict:
+                 defensive=0.1, log=print, config=None, family="mix") -> dict:
     """CE-IS estimate (``falsify.estimate.estimate``) and, with ``mc`` > 0, plain MC
     (``mc_estimate``) of the failure probability; writes DIR/estimate.json atomically into
     its own claimed folder (kind "falsify-estimate"); returns the record."""
@@ -278,7 +278,7 @@ def run_estimate(prob, out_dir, n_final=2048, n_level=1024, levels=6, rho=0.1, m
     claim_folder(out, "falsify-estimate", None, {"name": prob.name, "config": config, "seed": prob.seed})
     t0 = time.perf_counter()
     r = estimate(prob, gains, n_final=n_final, levels=levels, rho=rho, n_level=n_level, defensive=defensive,
-                 log=log)
+                 log=log, family=family)
     r["wall_s"] = round(time.perf_counter() - t0, 2)
     rec = {"name": prob.name, "parameters": list(prob.layout.names), "low": list(prob.layout.low),
            "high": list(prob.layout.high), "period": prob.periods[0], "duration": prob.cfg.duration,
@@ -351,6 +351,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-level", type=int, default=1024, help="--estimate: samples per CE level")
     ap.add_argument("--levels", type=int, default=6, help="--estimate: at most this many CE levels")
     ap.add_argument("--rho", type=float, default=0.1, help="--estimate: CE elite fraction")
+    ap.add_argument("--proposal", default="mix", metavar="FAMILY",
+                    help="--estimate: the CE proposal: mix (default), beta or gauss (falsify.estimate.FAMILIES)")
     ap.add_argument("--mc", type=int, default=0, help="--estimate: also N plain Monte-Carlo samples")
     ap.add_argument("--gain", action="append", metavar="NAME=VALUE", help="--estimate: set a gain (repeatable)")
     add_figure_args(ap)
@@ -376,6 +378,10 @@ def main(argv=None) -> int:
                     raise ValueError(f"{flag} must be >= {lo}, got {v}")
             if not 0 < args.rho < 1:
                 raise ValueError(f"--rho must be in (0, 1), got {args.rho}")
+            from ftibvs_jax import checks
+
+            from .estimate import FAMILIES
+            checks.choice("--proposal", args.proposal, FAMILIES)
     except ValueError as exc:
         print(f"ftibvs-falsify: error: {exc}", file=sys.stderr)   # as run_main and the other commands
         return 2
@@ -385,7 +391,8 @@ def main(argv=None) -> int:
         with folder_lock(args.out):     # refuses '' and an unwritable folder; a second run into it stops at once
             if args.estimate:
                 run_estimate(prob, args.out, n_final=args.n_final, n_level=args.n_level, levels=args.levels,
-                             rho=args.rho, mc=args.mc, gains=gains, config=config_dict(args.config, over))
+                             rho=args.rho, mc=args.mc, gains=gains, config=config_dict(args.config, over),
+                             family=args.proposal)
                 return 0
             run(prob, args.out, figures=False if args.no_figures else None,
                 baseline=False if args.no_baseline else None, config=config_dict(args.config, over),

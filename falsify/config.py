@@ -39,8 +39,11 @@ SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
                # and the rate of its per-chain adaptation toward an acceptance of 0.574
                "tempering": 0.1, "step_size": 0.05, "adapt": 1.0,
                # cem: samples per iteration, elite fraction, parameter smoothing, defensive weight
-               "cem_batch": 128, "cem_rho": 0.1, "cem_smoothing": 1.0, "cem_defensive": 0.1}
-OBJECTIVES = ("hard", "smooth")
+               "cem_batch": 128, "cem_rho": 0.1, "cem_smoothing": 1.0, "cem_defensive": 0.1,
+               # objective "windows": the horizon's equal time windows (sim.margin_windows) and the
+               # temperature of the soft mean over the windows' worst margins (search.smooth_margin)
+               "windows": 8, "window_temperature": 1.0}
+OBJECTIVES = ("hard", "smooth", "windows")
 # [search] method: the issue-14 gradient search, the searches of falsify.methods, random sampling
 METHODS = ("gradient", "descent", "mala", "cem", "random")
 ASSUMPTION_KEYS = {"clearance": 0.0, "separation": None, "path_step": 0.05}
@@ -110,6 +113,8 @@ class FalsifyProblem:
     cem_defensive: float = 0.1
     gallery: bool = False     # [output] gallery: cluster the failures, one scenario per mode (falsify.gallery)
     gallery_radius: float = 0.1
+    windows: int = 8          # [search] windows, window_temperature: objective "windows" (search.smooth_margin)
+    window_temperature: float = 1.0
 
     def config_for(self, period: float, smooth: bool = False, record: bool = False) -> fj.SimConfig:
         """The SimConfig of one control period: search (smoothed, checkpointed), exact
@@ -293,6 +298,10 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
         cem_smoothing=_number("search.cem_smoothing", s["cem_smoothing"], 0.0, strict_lo=True, hi=1.0),
         cem_defensive=_number("search.cem_defensive", s["cem_defensive"], 0.0, strict_lo=True, hi=1.0),
         gallery=out["gallery"],
+        windows=_number("search.windows", s["windows"], 1, cfg.replace(control_period=periods[0]).n_control,
+                        integer=True, note=" time windows of the horizon (at most its control instants)"),
+        window_temperature=_number("search.window_temperature", s["window_temperature"], 0.0, strict_lo=True,
+                                   note=" (normalised margin)"),
         gallery_radius=_number("output.gallery_radius", out["gallery_radius"], 0.0, strict_lo=True, hi=1.0,
                                note=" (box units, max norm)"))
     if prob.ratio and prob.ratio < 2:

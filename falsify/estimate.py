@@ -53,6 +53,8 @@ Z95 = 1.959963984540054
 MIN_FAILURES = 10      # fewer failures (or effective ones) in the final stage: the CI is flagged
 U_EPS = 1e-12          # samples are kept in [U_EPS, 1 - U_EPS] (finite log u, log(1 - u))
 AB_MIN, AB_MAX = 0.1, 1e4   # the range of a fitted Beta parameter (a degenerate elite set)
+GAUSS_SD_MIN = 1e-3         # the floor of a fitted normal's standard deviation (cube units)
+FAMILIES = ("beta", "gauss", "mix")
 
 
 # --------------------------------------------------------------------------------------
@@ -86,6 +88,94 @@ class Proposal:
     def to_dict(self) -> dict:
         return {"a": None if self.a is None else self.a.tolist(),
                 "b": None if self.b is None else self.b.tolist(), "alpha": self.alpha}
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussProposal:
+    """q(u) = alpha 1[u in cube] + (1 - alpha) N(u; mu, cov) on R^D (``family = "gauss"``):
+    a full-covariance normal in the cube's own coordinates, NOT truncated: a draw outside
+    the cube has p0 = 0, weight 0 and is not simulated (no rollout), so q needs no
+    normalisation over the cube and p0 / q <= 1 / alpha still. Unlike the product of Betas
+    it can align with a failure set that is a thin sheet oblique to the box's axes (the
+    end of case2_edge's FOV slope, which follows the Assumption-3 edge across theta_0 and y_0)."""
+    mu: np.ndarray
+    cov: np.ndarray
+    alpha: float
+
+    def sample(self, n: int, dim: int, rng: np.random.Generator) -> np.ndarray:
+        U = rng.random((n, dim))
+        k = rng.random(n) >= self.alpha
+        U[k] = rng.multivariate_normal(self.mu, self.cov, size=int(k.sum()), method="cholesky")
+        return U
+
+    def density(self, U: np.ndarray) -> np.ndarray:
+        U = np.atleast_2d(U)
+        return inside(U) * self.alpha + (1.0 - self.alpha) * gauss_density(U, self.mu, self.cov)
+
+    def weights(self, U: np.ndarray) -> np.ndarray:
+        """p0 / q: 1 / q inside the cube, 0 outside."""
+        U = np.atleast_2d(U)
+        return np.where(inside(U), 1.0 / self.density(U), 0.0)
+
+    def to_dict(self) -> dict:
+        return {"family": "gauss", "mu": self.mu.tolist(), "cov": self.cov.tolist(), "alpha": self.alpha}
+
+
+@dataclasses.dataclass(frozen=True)
+class MixProposal:
+    """q = alpha 1[cube] + (1 - alpha) (Beta part + normal part) / 2 (``family = "mix"``):
+    both parametric parts fitted to the same elites, so neither the box's geometry (a face
+    set, where the Beta product fits; an oblique sheet, where the normal does) needs to be
+    known beforehand; each part keeps half its efficiency (p0 / q <= 2 / ((1 - alpha) q_part))."""
+    beta: Proposal
+    gauss: GaussProposal
+    alpha: float
+
+    def sample(self, n: int, dim: int, rng: np.random.Generator) -> np.ndarray:
+        U = rng.random((n, dim))
+        c = rng.random(n)
+        kb = (c >= self.alpha) & (c < self.alpha + (1 - self.alpha) / 2)
+        kg = c >= self.alpha + (1 - self.alpha) / 2
+        U[kb] = np.clip(rng.beta(self.beta.a, self.beta.b, size=(int(kb.sum()), dim)), U_EPS, 1 - U_EPS)
+        U[kg] = rng.multivariate_normal(self.gauss.mu, self.gauss.cov, size=int(kg.sum()), method="cholesky")
+        return U
+
+    def density(self, U: np.ndarray) -> np.ndarray:
+        U = np.atleast_2d(U)
+        k = inside(U)
+        pb = np.zeros(len(U))
+        pb[k] = beta_density(np.clip(U[k], U_EPS, 1 - U_EPS), self.beta.a, self.beta.b)
+        return k * self.alpha + (1 - self.alpha) / 2 * (pb + gauss_density(U, self.gauss.mu, self.gauss.cov))
+
+    def weights(self, U: np.ndarray) -> np.ndarray:
+        U = np.atleast_2d(U)
+        return np.where(inside(U), 1.0 / self.density(U), 0.0)
+
+    def to_dict(self) -> dict:
+        return {"family": "mix", "beta": self.beta.to_dict(), "gauss": self.gauss.to_dict(), "alpha": self.alpha}
+
+
+def inside(U: np.ndarray) -> np.ndarray:
+    """[N] bool: the rows of U inside the open unit cube (p0 > 0)."""
+    return np.all((U > 0.0) & (U < 1.0), axis=1)
+
+
+def gauss_density(U: np.ndarray, mu, cov) -> np.ndarray:
+    """N(U; mu, cov) [N] for U [N, D]."""
+    L = np.linalg.cholesky(cov)
+    r = np.linalg.solve(L, (U - mu).T)
+    logdet = 2.0 * np.sum(np.log(np.diag(L)))
+    return np.exp(-0.5 * np.sum(r * r, axis=0) - 0.5 * (len(mu) * math.log(2 * math.pi) + logdet))
+
+
+def gauss_fit(U: np.ndarray, w: np.ndarray, floor: float = GAUSS_SD_MIN):
+    """Weighted MLE (mu [D], cov [D, D]) of a normal to the points U [n, D], weights w [n];
+    the covariance floored at ``floor``^2 I (a degenerate elite set)."""
+    w = np.asarray(w, np.float64) / np.sum(w)
+    mu = w @ U
+    d = U - mu
+    cov = (d * w[:, None]).T @ d + floor ** 2 * np.eye(U.shape[1])
+    return mu, cov
 
 
 def _betaln(a, b):
@@ -196,8 +286,36 @@ def is_stage(scores, w) -> dict:
     return {"p": p, "se": se, "ci": [max(0.0, p - Z95 * se), p + Z95 * se], "ess": ess}
 
 
+def _scores(score_fn, U):
+    """score_fn on the rows of U inside the cube; -inf (p0 = 0, no rollout) outside."""
+    s = np.full(len(U), -np.inf)
+    k = inside(U)
+    if k.any():
+        s[k] = np.asarray(score_fn(np.clip(U[k], U_EPS, 1 - U_EPS)), np.float64)
+    return s
+
+
+def _fit(family, U, w, q, smoothing, defensive):
+    """The next proposal of ``family`` fitted to the elites U (weights w), smoothed toward q."""
+    if family == "mix":
+        qb, qg = (q.beta, q.gauss) if isinstance(q, MixProposal) else (None, None)
+        return MixProposal(_fit("beta", U, w, qb, smoothing, defensive), _fit("gauss", U, w, qg, smoothing, defensive),
+                           defensive)
+    if family == "gauss":
+        mu, cov = gauss_fit(U, w)
+        if isinstance(q, GaussProposal) and smoothing < 1.0:
+            mu = smoothing * mu + (1 - smoothing) * q.mu
+            cov = smoothing * cov + (1 - smoothing) * q.cov
+        return GaussProposal(mu, cov, defensive)
+    a, b = ce_fit(np.clip(U, U_EPS, 1 - U_EPS), w)
+    if isinstance(q, Proposal) and q.a is not None and smoothing < 1.0:
+        a = smoothing * a + (1 - smoothing) * q.a
+        b = smoothing * b + (1 - smoothing) * q.b
+    return Proposal(a, b, defensive)
+
+
 def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: int = 6, rho: float = 0.1,
-          defensive: float = 0.1, smoothing: float = 1.0, seed: int = 0, log=None) -> dict:
+          defensive: float = 0.1, smoothing: float = 1.0, seed: int = 0, log=None, family: str = "mix") -> dict:
     """Multilevel cross-entropy adaptation of a defensive Beta-mixture proposal, then the
     importance-sampling estimate of P_p0(score >= 0) (see the module docstring).
 
@@ -208,6 +326,9 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
       levels: at most this many adaptation levels (0: the final stage samples p0, plain MC).
       rho: elite fraction; defensive: the weight alpha of the uniform component;
       smoothing: CE parameter smoothing beta (new = beta fit + (1 - beta) old; 1 = none).
+      family: the proposal's parametric part: "beta" (``Proposal``, the product of Betas,
+        for failure sets at a face of the box) or "gauss" (``GaussProposal``, a
+        full-covariance normal, for a thin sheet oblique to the axes).
     Returns a dict: p, se, ci (95 %, normal, clipped at 0), failures (in the final stage),
       n_final, rollouts (adaptation + final), rollouts_adapt, levels (gamma, elites, the
       proposal per level), proposal (the final one), ess (Kish effective sample size of
@@ -218,23 +339,21 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
         raise ValueError(f"rho must be in (0, 1), got {rho}")
     if not 0 < defensive <= 1:
         raise ValueError(f"defensive must be in (0, 1], got {defensive}")
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {list(FAMILIES)}, got {family!r}")
     rng = np.random.default_rng(seed)
     q = Proposal(None, None, defensive)
     hist, cost_adapt = [], 0
     for lev in range(levels):
         U = q.sample(n_level, dim, rng)
-        s = np.asarray(score_fn(U), np.float64)
+        s = _scores(score_fn, U)
         cost_adapt += _cost(s)
         fin = s[np.isfinite(s)]
         if fin.size == 0:
             raise ValueError("no sample of an adaptation level is in the nominal support")
         gamma = min(0.0, float(np.quantile(fin, 1.0 - rho)))
         el = s >= gamma
-        a, b = ce_fit(U[el], q.weights(U[el]))
-        if q.a is not None and smoothing < 1.0:
-            a = smoothing * a + (1 - smoothing) * q.a
-            b = smoothing * b + (1 - smoothing) * q.b
-        q = Proposal(a, b, defensive)
+        q = _fit(family, U[el], q.weights(U[el]), q, smoothing, defensive)
         hist.append({"level": lev, "gamma": gamma, "elites": int(el.sum()), "failures": int(np.sum(s >= 0)),
                      "rollouts": _cost(s), "proposal": q.to_dict()})
         if log:
@@ -242,7 +361,7 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
         if gamma >= 0.0:
             break
     U = q.sample(n_final, dim, rng)
-    s = np.asarray(score_fn(U), np.float64)
+    s = _scores(score_fn, U)
     st = is_stage(s, q.weights(U))
     f = s >= 0
     cost_final = _cost(s)
@@ -253,7 +372,7 @@ def ce_is(score_fn, dim: int, n_level: int = 1000, n_final: int = 2000, levels: 
     return {"method": "ce-is", **st, "failures": int(f.sum()), "warning": warn, "n_final": n_final,
             "rollouts": cost_adapt + cost_final,
             "rollouts_adapt": cost_adapt, "rollouts_final": cost_final, "levels": hist,
-            "proposal": q.to_dict(), "rho": rho, "n_level": n_level, "defensive": defensive}
+            "proposal": q.to_dict(), "rho": rho, "n_level": n_level, "defensive": defensive, "family": family}
 
 
 # --------------------------------------------------------------------------------------
@@ -326,7 +445,7 @@ def _conditional(r: dict, v: float, se_v: float) -> dict:
 
 def estimate(prob, gains: dict | None = None, n_final: int = 2000, levels: int = 6, rho: float = 0.1,
              n_level: int = 1000, defensive: float = 0.1, seed: int | None = None, n_valid: int = 4096,
-             ctrl=None, batch: int = 256, log=None) -> dict:
+             ctrl=None, batch: int = 256, log=None, family: str = "mix") -> dict:
     """CE-IS estimate of the failure probability of ``gains`` (None: the base scenario's)
     over the valid box of ``prob`` (a ``FalsifyProblem``) at its first control period.
     Returns ``ce_is``'s dict with p, se, ci conditional on validity (plus p_joint, se_joint,
@@ -335,7 +454,7 @@ def estimate(prob, gains: dict | None = None, n_final: int = 2000, levels: int =
     seed = prob.seed if seed is None else seed
     v, se_v = (1.0, 0.0) if n_valid == 0 else valid_fraction(prob, n_valid, seed + 104729)
     r = ce_is(box_score(prob, ctrl, batch=batch), prob.layout.dim, n_level=n_level, n_final=n_final, levels=levels,
-              rho=rho, defensive=defensive, seed=seed, log=log)
+              rho=rho, defensive=defensive, seed=seed, log=log, family=family)
     return _conditional(r, v, se_v)
 
 

@@ -83,7 +83,7 @@ def train_config(prob: FalsifyProblem, period: float, step: int = 0) -> fj.SimCo
 def _train_eval(prob, period, step, Z, ctrl):
     """(J [n], dJ/dz [n, D], training status [n]) of the training-mode rollouts at Z."""
     grad, _ = _programs(train_config(prob, period, step), prob.layout, prob.temperature, prob.grad_mode,
-                        prob.objective)
+                        prob.objective, prob.window_temperature)
     g, (J, st, _, _) = jax.device_get(grad(jnp.asarray(Z), _base_jax(prob), ctrl))
     return np.asarray(J, np.float64), np.asarray(g, np.float64), np.asarray(st)
 
@@ -94,7 +94,7 @@ def measure_train_ratio(prob: FalsifyProblem, z: np.ndarray, ctrl=None, repeat: 
     from ftibvs_jax.study import cost_ratio
     ctrl = ctrl or fj.FTIBVSC()
     grad, _ = _programs(train_config(prob, prob.periods[0], last_step(prob)), prob.layout, prob.temperature,
-                        prob.grad_mode, prob.objective)
+                        prob.grad_mode, prob.objective, prob.window_temperature)
     _, fwd = _programs(prob.config_for(prob.periods[0]), prob.layout, prob.temperature, prob.grad_mode,
                        prob.objective)
     b, zj = _base_jax(prob), jnp.asarray(z)

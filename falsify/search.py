@@ -20,6 +20,14 @@ smooth penalties; occlusion as the obstacles) and soft-minned across with temper
       the time average is dominated by the persistent steady-state tube margin (beta_inf_n
       = 3 px = 0.6 scales, the same for every scenario), so its gradient barely moves the
       starts toward short dips; hence "hard" is the default.
+  "windows": the time-local margins (issue 20): the rollout carries the margin minima
+      over ``search.windows`` = W equal time windows (``SimConfig.margin_windows``,
+      ``metrics.window_margins``); m_w = softmin_tau over the five margins of window w,
+      and J = -tau_w log((1/W) sum_w exp(-m_w / tau_w)) (tau_w =
+      ``search.window_temperature``), the soft mean of the windows' margins: between their
+      minimum (tau_w -> 0, "hard") and their mean (tau_w -> inf), so a near-miss in one
+      window (an obstacle passage, a turn) lowers J even when another window holds the
+      global minimum.
 A frozen (failed) rollout keeps a finite J and finite gradients (design §6, §8).
 The search rollouts use the surrogate of the ``[surrogate]`` table (by default
 ``smooth_sig = 0.01``, design §8), annealed over the steps by ``[continuation]``
@@ -68,24 +76,34 @@ DISTINCT_RADIUS = 0.02   # box units (max norm): failures closer than this are o
 # --------------------------------------------------------------------------------------
 # objective and compiled programs
 # --------------------------------------------------------------------------------------
-def smooth_margin(run, period: float, tau: float, objective: str = "hard"):
+def smooth_margin(run, period: float, tau: float, objective: str = "hard", window_tau: float = 1.0):
     """J (see the module docstring) of ONE rollout's Running metrics; finite always:
     the soft-min (``metrics.softmin``) of the normalised margins (``"hard"``:
-    ``metrics.normalised_margins``; ``"smooth"``: ``metrics.time_softmin_margins``)."""
+    ``metrics.normalised_margins``; ``"smooth"``: ``metrics.time_softmin_margins``;
+    ``"windows"``: the soft mean with temperature ``window_tau`` over the windows of the
+    soft-min of ``metrics.window_margins``; needs ``run.windows``)."""
+    if objective == "windows":
+        m = metrics.softmin(metrics.window_margins(run), tau)          # [W]
+        return metrics.softmin(m, window_tau) + window_tau * math.log(m.shape[-1])
     if objective == "hard":
         return metrics.softmin(metrics.normalised_margins(run), tau)
     return metrics.softmin(metrics.time_softmin_margins(run, period), tau)
 
 
 @functools.lru_cache(maxsize=None)
-def _programs(cfg: fj.SimConfig, layout: Layout, tau: float, mode: str, objective: str = "hard"):
-    """jitted (grad, forward) over a batch of starts for one static config."""
+def _programs(cfg: fj.SimConfig, layout: Layout, tau: float, mode: str, objective: str = "hard",
+              window_tau: float = 1.0):
+    """jitted (grad, forward) over a batch of starts for one static config. A config
+    without ``margin_windows`` (the exact law's confirmations) has J of "hard" for the
+    objective "windows" (its J is a record there, not the search signal)."""
+    if objective == "windows" and not cfg.margin_windows:
+        objective = "hard"
     low, high = jnp.asarray(layout.low), jnp.asarray(layout.high)
 
     def one(z, base, ctrl):
         sc = scenario_of(to_box(z, low, high), base, layout)
         st, run, _ = fj.rollout(sc, cfg, ctrl)
-        J = smooth_margin(run, cfg.control_period, tau, objective)
+        J = smooth_margin(run, cfg.control_period, tau, objective, window_tau)
         return J, (J, st.status, st.event_time, run)
 
     if mode == "reverse":
@@ -140,7 +158,8 @@ def search_config(prob: FalsifyProblem, period: float, step: int = 0) -> fj.SimC
     """The SimConfig of the search rollouts at ``step``: the surrogate of the continuation's
     stage of that step (``[surrogate]``, by default ``config.DEFAULT_SURROGATE``)."""
     c = prob.continuation
-    return c.config(prob.config_for(period).replace(checkpoint=True), c.stage_of(step, prob.steps))
+    cfg = c.config(prob.config_for(period).replace(checkpoint=True), c.stage_of(step, prob.steps))
+    return cfg.replace(margin_windows=prob.windows) if prob.objective == "windows" else cfg
 
 
 def surrogate_is_exact(prob: FalsifyProblem) -> bool:
@@ -153,7 +172,7 @@ def measure_ratio(prob: FalsifyProblem, z: np.ndarray, ctrl=None) -> tuple[float
     the search's (surrogate) gradient against one exact-law forward rollout."""
     ctrl = ctrl or fj.FTIBVSC()
     grad, _ = _programs(search_config(prob, prob.periods[0], 0), prob.layout, prob.temperature, prob.grad_mode,
-                        prob.objective)
+                        prob.objective, prob.window_temperature)
     _, fwd = _programs(prob.config_for(prob.periods[0]), prob.layout, prob.temperature, prob.grad_mode, prob.objective)
     b, zj = _base_jax(prob), jnp.asarray(z)
     t = cost_ratio(lambda: grad(zj, b, ctrl), lambda: fwd(zj, b, ctrl))
@@ -196,7 +215,8 @@ def gradient_search(prob: FalsifyProblem, ratio: float, ctrl=None, log=print) ->
         cost = 0.0
         for p_i, period in enumerate(prob.periods):
             rows = np.flatnonzero(period_of == p_i)
-            grad, _ = _programs(search_config(prob, period, k), prob.layout, prob.temperature, prob.grad_mode, prob.objective)
+            grad, _ = _programs(search_config(prob, period, k), prob.layout, prob.temperature, prob.grad_mode,
+                                prob.objective, prob.window_temperature)
             g, (J, st, tev, run) = jax.device_get(grad(jnp.asarray(Z[rows]), b, ctrl))
             G[rows], Js[rows] = np.asarray(g), np.asarray(J)
             cost += ratio * rows.size

@@ -122,6 +122,12 @@ class SimConfig:
         crossing of the worst normalised margin inside its control period,
         ``Running.event_frac``); the tuning objective's failure term then has a gradient.
         The rollout itself is unchanged.
+      margin_windows: also carry the minima of the five margins over this many equal time
+        windows of the horizon (``Running.windows`` [..., W, 5]: window w holds the control
+        instants k with floor(k W / K) = w; ``metrics.window_margins``), a time-local
+        margin for the falsification search (``[search] objective = "windows"``); 0 (the
+        default): not carried, the compiled program is unchanged. The rollout itself is
+        unchanged.
       implausible: names of ``PLAUSIBLE`` fields (e.g. ``["leader.v"]``) whose plausibility
         range is not checked (a value outside it is otherwise a ValueError naming the
         field, its unit and the range: a value in the wrong unit). Does not change the rollout.
@@ -148,6 +154,7 @@ class SimConfig:
     training: bool = False
     straight_through: bool = False
     event_time: bool = False
+    margin_windows: int = 0
     implausible: tuple = ()
 
     def __post_init__(self):
@@ -168,6 +175,8 @@ class SimConfig:
         _set(self, "record_every", integer("sim.record_every", self.record_every, lo=0,
                                            what="control instants; 0 = metrics only"))
         _set(self, "delay", integer("sim.delay", self.delay, lo=0, what="control periods"))
+        _set(self, "margin_windows", integer("sim.margin_windows", self.margin_windows, lo=0,
+                                             what="time windows of the horizon; 0 = off"))
         imp = self.implausible
         if not isinstance(imp, (list, tuple)) or not all(isinstance(x, str) and x in PLAUSIBLE for x in imp):
             raise ValueError(f"sim.implausible must be a list of field names from {sorted(PLAUSIBLE)} "
@@ -228,6 +237,9 @@ class SimConfig:
             raise ValueError(f"sim.record_every = {self.record_every} exceeds the number of control "
                              f"instants K = {K} (duration / control_period); use 1 <= record_every <= {K}, "
                              f"or 0 for metrics only")
+        if self.margin_windows > K:
+            raise ValueError(f"sim.margin_windows = {self.margin_windows} exceeds the number of control "
+                             f"instants K = {K} (duration / control_period); use 0 <= margin_windows <= {K}")
         if self.delay >= K:
             raise ValueError(f"sim.delay = {self.delay} control periods must be < the number of control "
                              f"instants K = {K} (no control would ever be applied)")

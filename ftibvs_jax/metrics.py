@@ -210,6 +210,18 @@ def normalised_margins(run):
     return xp.minimum(xp.where(fin, xp.where(fin, x, 0.0), PENALTY_CAP), PENALTY_CAP)
 
 
+def window_margins(run):
+    """[..., W, 5] the time-local margins of a run with ``SimConfig.margin_windows`` = W:
+    each window's margin minima (``Running.windows``) normalised and capped as
+    ``normalised_margins`` (a window without ok instants, or an absent margin: the cap)."""
+    if run.windows is None:
+        raise ValueError("the run carries no window margins: set sim.margin_windows > 0 (time windows)")
+    xp = _xp(run.windows)
+    x = run.windows / xp.asarray(MARGIN_SCALES, run.windows.dtype)
+    fin = xp.isfinite(x)
+    return xp.minimum(xp.where(fin, xp.where(fin, x, 0.0), PENALTY_CAP), PENALTY_CAP)
+
+
 def time_softmin_margins(run, control_period):
     """[..., 5] soft-min over time of each normalised margin: -log(pen_k / T_ok) for the
     four penalised margins (pen_k = int exp(-margin_k / scale_k) dt over the T_ok s before

@@ -47,6 +47,10 @@ class Running:
     # failed scenario's event crossed 0, in (0, 1] (linear interpolation of that margin over
     # its scale between the last ok instant and the event instant; 1 for another event)
     event_frac: Array = None
+    # with SimConfig.margin_windows = W > 0 only (else None): [..., W, 5] minima of the five
+    # margins (MARGIN_NAMES order, raw units as ``mins``) over the ok instants of each of W
+    # equal time windows (instant k in window floor(k W / K)); inf where a window has none
+    windows: Array = None
 
     def rms_error(self, control_period: float):
         """[..., 2] RMS of (e_m, e_n) over the ok instants (px); nan with none (metrics.rms_error)."""
@@ -65,11 +69,12 @@ class Running:
         return column(self, name)
 
 
-def init_running(dtype, event_time: bool = False) -> dict:
+def init_running(dtype, event_time: bool = False, windows: int = 0) -> dict:
     """The scan's running-metric carry: separate [] / [2] arrays (a [B, 12] carry with a
     short minor axis costs far more per step on CPU); ``to_running`` stacks them.
     ``event_time`` (SimConfig.event_time) adds the five normalised margins of the last
-    instant and the event's fraction of its period."""
+    instant and the event's fraction of its period; ``windows`` W > 0
+    (SimConfig.margin_windows) the [W, 5] window minima of the margins."""
     z = jnp.zeros((), dtype)
     run = {f"min_{k}": jnp.asarray(jnp.inf, dtype) for k in MIN_KEYS}
     run.update({k: z for k in INT_KEYS})
@@ -78,6 +83,8 @@ def init_running(dtype, event_time: bool = False) -> dict:
     if event_time:
         run.update({f"prev_{k}": jnp.asarray(PENALTY_CAP, dtype) for k in MIN_KEYS})
         run["event_frac"] = jnp.ones((), dtype)
+    if windows:
+        run["windows"] = jnp.full((windows, len(MIN_KEYS)), jnp.inf, dtype)
     return run
 
 
@@ -85,7 +92,8 @@ def to_running(run: dict) -> Running:
     st = lambda ks: jnp.stack([run[k] for k in ks], axis=-1)
     return Running(mins=st([f"min_{k}" for k in MIN_KEYS]), ints=st(INT_KEYS),
                    peaks=st(["peak_v", "peak_w"]), settle=st(["settle_m", "settle_n"]),
-                   final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"], event_frac=run.get("event_frac"))
+                   final_error=st(["final_m", "final_n"]), n_ok=run["n_ok"], event_frac=run.get("event_frac"),
+                   windows=run.get("windows"))
 
 
 # the event code of each margin's crossing, in MARGIN_NAMES order
@@ -149,4 +157,11 @@ def accumulate(run: dict, st, margins, e_m, e_n, va, wa, go, ev, fail, t_k, sc: 
         frac, prev = _event_fraction(run, margins, ev, fail, st.k)
         new_run["event_frac"] = jnp.where(fail, frac, run["event_frac"])
         new_run.update({k_: jnp.where(go, v_, run[k_]) for k_, v_ in prev.items()})
+    if cfg.margin_windows:
+        # the time-local margins: instant k's margins enter window floor(k W / K)
+        W = cfg.margin_windows
+        w = jnp.minimum(st.k * W // cfg.n_control, W - 1)
+        hit = go & (jnp.arange(W) == w)
+        win = run["windows"]
+        new_run["windows"] = jnp.where(hit[:, None], jnp.minimum(win, jnp.stack(margins)[None, :]), win)
     return new_run

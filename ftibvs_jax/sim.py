@@ -150,5 +150,6 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
     if cfg.checkpoint:
         block = jax.checkpoint(block)
     xs = jnp.arange(n_blocks) if report is not None else None     # the default program is unchanged
-    (st, run), recs = jax.lax.scan(block, (st0, init_running(dtype, cfg.event_time)), xs, length=n_blocks)
+    run0 = init_running(dtype, cfg.event_time, cfg.margin_windows)
+    (st, run), recs = jax.lax.scan(block, (st0, run0), xs, length=n_blocks)
     return st, to_running(run), recs

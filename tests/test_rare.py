@@ -94,7 +94,7 @@ def test_wilson():
 
 def test_ce_is_unbiased_on_the_toy_and_cheaper_than_mc():
     p_true = A * A
-    res = [E.ce_is(corner, 2, n_level=500, n_final=2000, levels=6, rho=0.1, seed=s) for s in range(5)]
+    res = [E.ce_is(corner, 2, n_level=500, n_final=2000, levels=6, rho=0.1, seed=s, family="beta") for s in range(5)]
     for r in res:
         assert r["ci"][0] <= p_true <= r["ci"][1], r
         assert r["rollouts"] == r["rollouts_adapt"] + 2000 and len(r["levels"]) <= 6
@@ -109,6 +109,41 @@ def test_ce_is_unbiased_on_the_toy_and_cheaper_than_mc():
     m = E.monte_carlo(corner, res[0]["rollouts"], 2, seed=0)
     assert m["rollouts"] == res[0]["rollouts"]
     assert m["ci"][1] - m["ci"][0] > 5 * (res[0]["ci"][1] - res[0]["ci"][0])
+
+
+def _mc_ratio(res, p):
+    """Plain MC's samples for the widest of the intervals of ``res``, over the most rollouts of one."""
+    half = max((r["ci"][1] - r["ci"][0]) / 2 for r in res)
+    return p * (1 - p) * (E.Z95 / half) ** 2 / max(r["rollouts"] for r in res)
+
+
+def oblique_sheet(U):
+    """Toy: failure iff |u_0 + u_1 - 1.5| <= 1e-3, a thin sheet oblique to the axes, of
+    probability exactly 1e-3 (u_0 + u_1 has density 2 - s on [1, 2])."""
+    U = np.asarray(U)
+    return 1e-3 - np.abs(U[:, 0] + U[:, 1] - 1.5)
+
+
+def test_the_normal_and_the_mixture_follow_an_oblique_sheet():
+    """The Beta product cannot align with a sheet oblique to the axes (case2_edge's failure
+    set); the full-covariance normal and the Beta+normal mixture (the default) can, and the
+    mixture keeps the Beta's win on the corner set. Five seeds each, 2,000 final samples."""
+    run = lambda f, fam: [E.ce_is(f, 2, n_level=500, n_final=2000, levels=6, seed=s, family=fam) for s in range(5)]
+    beta = run(oblique_sheet, "beta")
+    assert _mc_ratio(beta, 1e-3) < 2 and max(abs(r["p"] - 1e-3) / r["se"] for r in beta) > 3
+    for fam in ("gauss", "mix"):
+        res = run(oblique_sheet, fam)
+        assert all(abs(r["p"] - 1e-3) < 3 * r["se"] and r["levels"][-1]["gamma"] == 0 for r in res), (fam, res)
+        assert _mc_ratio(res, 1e-3) > 30, fam
+    mix = run(corner, "mix")
+    assert all(abs(r["p"] - 1e-3) < 3 * r["se"] for r in mix) and _mc_ratio(mix, 1e-3) > 30
+    q = E.GaussProposal(np.array([0.9, 0.5]), np.array([[0.04, 0.01], [0.01, 0.02]]), 0.1)
+    U = q.sample(200_000, 2, np.random.default_rng(1))
+    w = q.weights(U)
+    assert np.all(w[~E.inside(U)] == 0) and np.all(w <= 1 / 0.1)
+    assert np.mean(w) == pytest.approx(1.0, abs=0.01)                   # E_q[p0 / q] = P_p0(cube) = 1
+    with pytest.raises(ValueError, match="family must be one of"):
+        E.ce_is(corner, 2, family="normal")
 
 
 def test_points_outside_the_support_cost_nothing():

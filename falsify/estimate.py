@@ -21,9 +21,17 @@ its density vanishes at the faces, so the far corner of the set carried rare lar
 and all five seeds' estimates came out low (0.80-0.92e-3, two of five 95 % intervals
 missing 1e-3); the Beta proposal covered 1e-3 in all five.
 
+``family`` (``--proposal``) picks the parametric part: "beta" (the product of Betas above),
+"gauss" (``GaussProposal``: a full-covariance normal in the cube's coordinates, not
+truncated: a draw outside the cube has p0 = 0, weight 0 and costs no rollout) or "mix" (the
+default, ``MixProposal``: half of each, both fitted to the same elites). Measured: the Beta
+product cannot align with a thin failure sheet oblique to the axes (case2_edge: 11-65
+effective failures, intervals up to 10x wider), the normal misses a corner set
+(case2_rare: 0.03-0.08 % against 0.25 %), the mixture does both (docs/results.md).
+
 Multilevel CE (Rubinstein & Kroese): level 0 samples p0; each level draws ``n_level`` points
 from the current q, takes gamma = min(0, the (1 - rho) quantile of the scores), and refits
-(a, b) to the elites (score >= gamma) weighted by p0 / q; it stops after the first level
+the proposal to the elites (score >= gamma) weighted by p0 / q; it stops after the first level
 with gamma = 0 or after ``levels`` levels. The final stage draws ``n_final`` fresh points
 from the adapted q and returns
 

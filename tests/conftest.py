@@ -34,7 +34,7 @@ if ROOT not in sys.path:
 # machine (a pytest run with per-test timings); a file not listed counts as 5 s. A stale
 # table only costs balance, never a test.
 _SECONDS = {
-    "test_tuning.py": 37, "test_training.py": 30, "test_rare.py": 24, "test_core_gradients.py": 33, "test_core_rollout.py": 27, "test_properties.py": 23,
+    "test_tuning.py": 37, "test_training.py": 30, "test_rare.py": 26, "test_windows.py": 12, "test_core_gradients.py": 33, "test_core_rollout.py": 27, "test_properties.py": 23,
     "test_sweeps.py": 22, "test_units_and_vary.py": 5, "test_core_compiled.py": 22, "test_core_baselines.py": 21, "test_core_events.py": 15,
     "test_falsify.py": 13, "test_design_obstacles.py": 14, "test_search.py": 8, "test_docs.py": 13, "test_surrogate.py": 12, "test_time.py": 10,
     "test_numba_step.py": 10, "test_animate.py": 10, "test_reliability_studies.py": 9,

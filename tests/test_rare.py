@@ -12,6 +12,7 @@ Every test is seeded; nothing depends on the machine's speed.
 """
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,6 +145,13 @@ def test_the_normal_and_the_mixture_follow_an_oblique_sheet():
     assert np.mean(w) == pytest.approx(1.0, abs=0.01)                   # E_q[p0 / q] = P_p0(cube) = 1
     with pytest.raises(ValueError, match="family must be one of"):
         E.ce_is(corner, 2, family="normal")
+
+
+def test_cli_refuses_an_unknown_proposal(tmp_path, capsys):
+    cfg = str(Path(__file__).resolve().parents[1] / "falsify" / "configs" / "case2_edge.toml")
+    rc = fcli.main([cfg, "--estimate", "--proposal", "normal", "--out", str(tmp_path / "e")])
+    assert rc == 2 and "--proposal must be one of ['beta', 'gauss', 'mix'], got 'normal'" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
 
 
 def test_points_outside_the_support_cost_nothing():

@@ -6,7 +6,8 @@ scenarios, the assumptions), ``search`` (gradient search and random baseline),
 ``methods`` (the searches for rare failures of issue 20: many-start descent with restarts,
 MALA on the tempered failure distribution, the cross-entropy method; ``[search] method``),
 ``failures`` (saved, replayable failures), ``estimate`` (the failure probability over a box:
-cross-entropy importance sampling and plain Monte Carlo), ``cli`` (``ftibvs-falsify``)."""
+cross-entropy importance sampling and plain Monte Carlo; its proposal families in
+``proposals``), ``figures`` (the comparison figure), ``cli`` (``ftibvs-falsify``)."""
 from .config import SEARCH_LEAVES, FalsifyProblem, Layout, load_config, make_layout
 from .space import check, feasibility, from_box, sample_valid, to_box
 from .search import Found, Trace, gradient_search, random_search, smooth_margin

@@ -40,6 +40,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from .figures import plot_comparison, redraw  # noqa: F401 (falsify.cli.redraw: documented)
+
 
 def _setup():
     import jax
@@ -50,152 +52,82 @@ def _surrogate(prob) -> str:
     return prob.continuation.describe()
 
 
-def plot_comparison(traces, path, title="", causes=None):
-    """Failures found, failures by cause and the worst exact margin, against rollouts.
-
-    Args:
-      traces: the ``search.Trace`` of each method (cumulative rollouts, failures, worst
-        normalised exact margin per batch; ``found`` gives the causes).
-      path: the file (its suffix follows ``--format``).
-      causes: {method: {cause: count}} (default: counted from each trace's ``found``).
-    Left: confirmed failures (log: units and hundreds side by side). Middle: failures by
-    cause per method. Right: the worst normalised exact margin so far (0 = a failure), drawn
-    only when it is not 0 from every method's first batch (it would be a flat line).
-    Returns the path written.
-    """
-    import numpy as np
-
-    from ftibvs_jax import plotting
-    from ftibvs_jax.plotting import pyplot, save_figure
-
-    from .search import cause_name
-    plt = pyplot()
-    colors = {"gradient": "tab:red", "random": "tab:blue", "descent": "tab:orange", "mala": "tab:purple",
-              "cem": "tab:green"}
-    traces = [tr for tr in traces if tr.rollouts]
-    if causes is None:
-        causes = {tr.method: dict(Counter(cause_name(f.status) for f in tr.found)) for tr in traces}
-    informative = any(w > 0 for tr in traces for w in tr.worst)
-    n = 3 if informative else 2
-    fig, ax = plt.subplots(1, n, figsize=(4.6 * n, 3.9), squeeze=False, constrained_layout=True)
-    ax = ax[0]
-    for k, tr in enumerate(traces):
-        c = colors.get(tr.method, f"C{k}")
-        first = next(((r, f) for r, f in zip(tr.rollouts, tr.failures) if f > 0), None)
-        lab = f"{tr.method}: {tr.failures[-1]} in {tr.rollouts[-1]:.0f} rollouts"
-        if tr.method == "random" and tr.rollouts[-1] > 0:   # one rollout per sample: the failure fraction
-            lab += f" ({tr.failures[-1] / tr.rollouts[-1]:.0%} of samples)"
-        ax[0].step(tr.rollouts, tr.failures, where="post", color=c, label=lab)
-        if first is not None:
-            ax[0].plot(*first, "o", color=c, ms=4)
-        if informative:
-            ax[2].step(tr.rollouts, tr.worst, where="post", color=c, label=tr.method)
-    from matplotlib.ticker import StrMethodFormatter
-    ax[0].set_yscale("symlog", linthresh=1)   # units and hundreds side by side, and 0 on the axis
-    ax[0].set_ylim(0, max([1] + [tr.failures[-1] for tr in traces]) * 8)   # room for the legend
-    ax[0].yaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
-    ax[0].set_xlabel("rollouts (gradient step = ratio x forward)")
-    ax[0].set_ylabel("confirmed failures")
-    ax[0].set_title("failures found (dot: the first)", fontsize=9)
-    ax[0].legend(fontsize=7, loc="upper left")
-    names = sorted({cn for m in causes.values() for cn in m}, key=lambda cn: -sum(m.get(cn, 0) for m in causes.values()))
-    y = np.arange(len(names))
-    h = 0.8 / max(len(causes), 1)
-    for k, (method, m) in enumerate(causes.items()):
-        v = [m.get(cn, 0) for cn in names]
-        bars = ax[1].barh(y + (k - (len(causes) - 1) / 2) * h, v, height=h, color=colors.get(method, f"C{k}"),
-                          label=method)
-        ax[1].bar_label(bars, labels=[str(x) if x else "" for x in v], fontsize=7, padding=2)
-    ax[1].set_yticks(y, names, fontsize=8)
-    ax[1].invert_yaxis()
-    ax[1].set_xlim(0, max([1] + [v for m in causes.values() for v in m.values()]) * 1.15)
-    ax[1].set_xlabel("confirmed failures")
-    ax[1].set_title("failures by cause", fontsize=9)
-    ax[1].legend(fontsize=7, loc="lower right")
-    if informative:
-        ax[2].set_xlabel("rollouts")
-        ax[2].set_ylabel("worst normalised exact margin")
-        ax[2].set_title("worst margin so far (0 = a failure)", fontsize=9)
-        ax[2].set_ylim(bottom=-0.02)
-        ax[2].legend(fontsize=7)
-    for a in ax:
-        a.grid(alpha=0.3)
-    if title:
-        fig.suptitle(plotting.plain(title), fontsize=10)   # a config name may hold a $
-    return save_figure(fig, path, dpi=110)
-
-
-def redraw(folder, title=None):
-    """Redraw ``comparison`` of a finished run from its history.csv and failures.csv (e.g.
-    with another ``figure_options``); returns the path."""
-    import json
-
-    from .search import Trace
-    folder = Path(folder)
-    traces = {}
-    with open(folder / "history.csv", newline="") as fh:
-        for row in csv.DictReader(fh):
-            tr = traces.setdefault(row["method"], Trace(row["method"]))
-            tr.rollouts.append(float(row["rollouts"]))
-            tr.failures.append(int(row["failures"]))
-            tr.worst.append(float(row["worst_margin"]))
-    causes = {m: {} for m in traces}
-    with open(folder / "failures.csv", newline="") as fh:
-        for row in csv.DictReader(fh):
-            causes.setdefault(row["source"], {})
-            causes[row["source"]][row["cause"]] = causes[row["source"]].get(row["cause"], 0) + 1
-    if title is None:
-        name = json.loads((folder / "summary.json").read_text())["name"]
-        title = f"{name}: gradient falsification vs random sampling"
-    return plot_comparison(list(traces.values()), folder / "comparison.png", title, causes)
-
-
 def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gallery=None) -> dict:
     """Run the search of ``[search] method`` (default the gradient search), the random
     baseline with the same rollouts, save confirmed failures; returns the summary.
     ``config``: the parsed config (with overrides) recorded in summary.json and run.json;
     ``gallery`` (default ``[output] gallery``): also the gallery of failure modes
     (``falsify.gallery.write_gallery``: DIR/gallery.csv, gallery.json, gallery/<id>/)."""
-    import io
-
-    import numpy as np
-
-    from ftibvs_jax.study import atomic_json, atomic_write, claim_folder, provenance
-
-    from .failures import save_failure
-    from .methods import default_budget, measure_train_ratio, run_method
-    from .search import cause_name, distinct_failures, measure_ratio, random_search
-    from .space import feasibility, from_box, sample_valid
+    from ftibvs_jax.study import atomic_json, claim_folder
     out = Path(out_dir)
     claim_folder(out, "falsify", None, {"name": prob.name, "config": config, "seed": prob.seed})
     figures = prob.figures if figures is None else figures
     baseline = prob.baseline if baseline is None else baseline
-    method = prob.method
-    log(f"{prob.name}: {prob.layout.dim} searched parameters, search {method}, {prob.starts} starts x "
+    log(f"{prob.name}: {prob.layout.dim} searched parameters, search {prob.method}, {prob.starts} starts x "
         f"{prob.steps} steps, periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {prob.grad_mode} gradients")
     t0 = time.perf_counter()
+    ratio, timing = _cost_ratio(prob, log)
+    traces, walls = _search_and_baseline(prob, ratio, baseline, log)
+    rows, saved = _save_failures(prob, traces, out, figures)
+    _write_tables(out, rows, traces)
+    gallery = prob.gallery if gallery is None else gallery
+    modes = None
+    if gallery:
+        from .gallery import write_gallery
+        modes = write_gallery(prob, [f for tr in traces for f in tr.found], out, prob.gallery_radius,
+                              figures=figures, log=log)
+    title = (f"{prob.name}: gradient falsification vs random sampling" if prob.method == "gradient"
+             else f"{prob.name}: {prob.method} search vs random sampling")
+    fig = Path(plot_comparison(traces, out / "comparison.png", title))
+    summ = _summary(prob, traces, walls, rows, saved, modes, ratio, timing, config, t0)
+    atomic_json(out / "summary.json", summ)
+    _log_result(summ, prob.method, log)
+    log(f"wrote {out}/summary.json, history.csv, {fig.name}, failures.csv, failures/ ({len(saved)} saved)")
+    return summ
+
+
+def _cost_ratio(prob, log) -> tuple[float, dict | None]:
+    """(the cost of a gradient step in rollouts, its timing or None): none for a search
+    without gradients, ``baseline.ratio`` when given, else measured on the starts."""
+    import numpy as np
+
+    from .methods import measure_train_ratio
+    from .search import measure_ratio
+    from .space import from_box, sample_valid
     rng = np.random.default_rng(prob.seed + 2)
     z = from_box(sample_valid(prob, prob.starts // len(prob.periods), rng), prob.low, prob.high)
-    if method in ("cem", "random"):       # no gradient: nothing to measure
-        ratio, timing = 0.0, None
-    elif prob.ratio:                      # given: skip the measurement (and its extra compile)
-        ratio, timing = prob.ratio, None
-        log(f"  cost of a gradient step: {ratio:.2f} rollouts (baseline.ratio)")
-    else:
-        ratio, timing = (measure_ratio if method == "gradient" else measure_train_ratio)(prob, z)
-        log(f"  cost of a gradient step: {ratio:.2f} rollouts (measured {timing['measured_ratio']:.2f}: "
-            f"grad {timing['grad_s']:.2f} s, forward {timing['forward_s']:.2f} s for {len(z)} starts)")
+    if prob.method in ("cem", "random"):  # no gradient: nothing to measure
+        return 0.0, None
+    if prob.ratio:                        # given: skip the measurement (and its extra compile)
+        log(f"  cost of a gradient step: {prob.ratio:.2f} rollouts (baseline.ratio)")
+        return prob.ratio, None
+    ratio, timing = (measure_ratio if prob.method == "gradient" else measure_train_ratio)(prob, z)
+    log(f"  cost of a gradient step: {ratio:.2f} rollouts (measured {timing['measured_ratio']:.2f}: "
+        f"grad {timing['grad_s']:.2f} s, forward {timing['forward_s']:.2f} s for {len(z)} starts)")
+    return ratio, timing
+
+
+def _search_and_baseline(prob, ratio, baseline, log) -> tuple[list, list]:
+    """([the search's trace, the random baseline's (when run)], their wall times in s): the
+    baseline gets the rollouts the search spent."""
+    from .methods import default_budget, run_method
+    from .search import random_search
     tg = time.perf_counter()
-    grad_tr = run_method(prob, method, ratio, default_budget(prob, ratio), log=log)
-    t_grad = time.perf_counter() - tg
-    budget = grad_tr.rollouts[-1] if grad_tr.rollouts else 0.0
-    traces = [grad_tr]
-    t_rand = 0.0
-    if baseline and budget > 0 and method != "random":
+    traces = [run_method(prob, prob.method, ratio, default_budget(prob, ratio), log=log)]
+    walls = [time.perf_counter() - tg, 0.0]
+    budget = traces[0].rollouts[-1] if traces[0].rollouts else 0.0
+    if baseline and budget > 0 and prob.method != "random":
         tr0 = time.perf_counter()
         traces.append(random_search(prob, budget, log=log))
-        t_rand = time.perf_counter() - tr0
+        walls[1] = time.perf_counter() - tr0
+    return traces, walls
 
+
+def _save_failures(prob, traces, out, figures) -> tuple[list, dict]:
+    """(the rows of failures.csv, {id: save_failure's record}): every confirmed failure,
+    the first ``max_saved`` of each method saved (replayable) under out/failures/<id>/."""
+    from .failures import save_failure
+    from .search import cause_name
     rows, saved = [], {}
     for tr in traces:
         for i, f in enumerate(tr.found):
@@ -208,6 +140,14 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gall
                 row["kind"], row["replay_matches"] = s["kind"], s["replay_matches"]
                 saved[ident] = s
             rows.append(row)
+    return rows, saved
+
+
+def _write_tables(out, rows, traces):
+    """out/failures.csv (``rows``) and out/history.csv (every trace, batch by batch), atomically."""
+    import io
+
+    from ftibvs_jax.study import atomic_write
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=["id", "source", "cause", "time", "period", "rollouts", "start", "step",
                                         "kind", "replay_matches"])
@@ -221,49 +161,52 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gall
         for b, (c, n, m) in enumerate(zip(tr.rollouts, tr.failures, tr.worst)):
             w.writerow([tr.method, b, round(c, 2), n, round(m, 6)])
     atomic_write(out / "history.csv", buf.getvalue())
-    gallery = prob.gallery if gallery is None else gallery
-    modes = None
-    if gallery:
-        from .gallery import write_gallery
-        modes = write_gallery(prob, [f for tr in traces for f in tr.found], out, prob.gallery_radius,
-                              figures=figures, log=log)
-    title = (f"{prob.name}: gradient falsification vs random sampling" if method == "gradient"
-             else f"{prob.name}: {method} search vs random sampling")
-    fig = Path(plot_comparison(traces, out / "comparison.png", title))
 
-    def per_method(tr, wall):
-        rs = [r for r in rows if r["source"] == tr.method]
-        return {"rollouts": tr.rollouts[-1] if tr.rollouts else 0, "failures": len(tr.found),
-                "distinct_failures": distinct_failures(tr, prob.low, prob.high),
-                "first_failure_after_rollouts": tr.found[0].rollouts if tr.found else None,
-                "worst_margin": tr.worst[-1] if tr.worst else None,
-                "by_cause": dict(Counter(r["cause"] for r in rs)),
-                "by_kind_saved": dict(Counter(r["kind"] for r in rs if r["replay_matches"] != "")),
-                "wall_s": round(wall, 2)}
 
-    summ = {"name": prob.name, "description": prob.description, "parameters": list(prob.layout.names),
+def _per_method(prob, tr, wall, rows) -> dict:
+    """summary.json's record of one method's trace."""
+    from .search import distinct_failures
+    rs = [r for r in rows if r["source"] == tr.method]
+    return {"rollouts": tr.rollouts[-1] if tr.rollouts else 0, "failures": len(tr.found),
+            "distinct_failures": distinct_failures(tr, prob.low, prob.high),
+            "first_failure_after_rollouts": tr.found[0].rollouts if tr.found else None,
+            "worst_margin": tr.worst[-1] if tr.worst else None,
+            "by_cause": dict(Counter(r["cause"] for r in rs)),
+            "by_kind_saved": dict(Counter(r["kind"] for r in rs if r["replay_matches"] != "")),
+            "wall_s": round(wall, 2)}
+
+
+def _summary(prob, traces, walls, rows, saved, modes, ratio, timing, config, t0) -> dict:
+    """summary.json: the problem, the cost ratio, each method's record, the gallery, the saved
+    failures, the config and the provenance."""
+    from ftibvs_jax.study import provenance
+
+    from .space import feasibility
+    method = prob.method
+    return {"name": prob.name, "description": prob.description, "parameters": list(prob.layout.names),
             "low": list(prob.layout.low), "high": list(prob.layout.high), "periods": list(prob.periods),
             "duration": prob.cfg.duration, "dt": prob.cfg.dt, "starts": prob.starts, "steps": prob.steps,
             "lr": prob.lr, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
             "cost_ratio": ratio, "timing": timing, "feasible_fraction": feasibility(prob),
-            "method": method, "budget": budget,
-            method: per_method(grad_tr, t_grad),
+            "method": method, "budget": traces[0].rollouts[-1] if traces[0].rollouts else 0.0,
+            method: _per_method(prob, traces[0], walls[0], rows),
             **({} if method == "random" else
-               {"random": per_method(traces[1], t_rand) if len(traces) > 1 else None}),
+               {"random": _per_method(prob, traces[1], walls[1], rows) if len(traces) > 1 else None}),
             "gallery": None if modes is None else [{k: m[k] for k in ("id", "cause", "size", "time", "source")}
                                                    for m in modes],
             "saved": sorted(saved), "all_replays_match": all(s["replay_matches"] for s in saved.values()),
             "wall_s": round(time.perf_counter() - t0, 2),
             "seed": prob.seed, "config": config,
             "provenance": provenance(config=config, seeds={"seed": prob.seed})}
-    atomic_json(out / "summary.json", summ)
+
+
+def _log_result(summ, method, log):
+    """The one line of the result: failures, rollouts, causes, worst margin (and the baseline's)."""
     g, r = summ[method], (summ["random"] if method != "random" else None)
     log(f"{method}: {g['failures']} failures in {g['rollouts']:.0f} rollouts {g['by_cause']}, worst margin "
         f"{g['worst_margin']:.4f}" + ("" if r is None else
                                       f"; random: {r['failures']} failures {r['by_cause']}, worst margin "
                                       f"{r['worst_margin']:.4f}"))
-    log(f"wrote {out}/summary.json, history.csv, {fig.name}, failures.csv, failures/ ({len(saved)} saved)")
-    return summ
 
 
 def run_estimate(prob, out_dir, n_final=2048, n_level=1024, levels=6, rho=0.1, mc=0, gains=None,

@@ -213,7 +213,9 @@ def load_config(path_or_dict, overrides: dict | None = None) -> FalsifyProblem:
         raise ValueError(f"{path}: {exc}" if path is not None else str(exc)) from None
 
 
-def _load(d: dict, path, overrides) -> FalsifyProblem:
+def _top_level(d: dict, overrides) -> None:
+    """Apply ``overrides`` {section.key: value} to the config table ``d`` (in place) and check
+    its top level: the known keys, ``base`` present, the texts and the tables."""
     checks.table("the falsification config", d)
     for k, v in (overrides or {}).items():
         sec, _, key = k.partition(".")
@@ -230,6 +232,25 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
     for k in TOP_KEYS - {"name", "description", "base", "seed"}:
         if d.get(k) is not None:
             checks.table(k, d[k])
+
+
+def _periods(s: dict, cfg) -> tuple:
+    """search.periods (default the base's control period): positive, distinct, each a valid
+    control period of ``cfg`` (``SimConfig`` checks the range and the multiple of dt)."""
+    periods = s["periods"] if s["periods"] is not None else [cfg.control_period]
+    periods = tuple(checks.numbers("search.periods", periods, lo=0.0, strict=True, unit="s: control periods"))
+    if len(set(periods)) != len(periods):
+        raise ValueError(f"search.periods has duplicates: {list(periods)}")
+    for i, p in enumerate(periods):
+        try:
+            cfg.replace(control_period=p)
+        except ValueError as exc:
+            raise ValueError(f"search.periods[{i}] = {p!r} s: {exc}") from None
+    return periods
+
+
+def _load(d: dict, path, overrides) -> FalsifyProblem:
+    _top_level(d, overrides)
     seed = checks.seed("seed", d.get("seed", 0))
     try:
         base, cfg, meta = fj.load(resolve_path(d["base"], path))
@@ -247,15 +268,7 @@ def _load(d: dict, path, overrides) -> FalsifyProblem:
     a = _table(d.get("assumptions"), "assumptions", ASSUMPTION_KEYS)
     bl = _table(d.get("baseline"), "baseline", BASELINE_KEYS)
     out = _table(d.get("output"), "output", OUTPUT_KEYS)
-    periods = s["periods"] if s["periods"] is not None else [cfg.control_period]
-    periods = tuple(checks.numbers("search.periods", periods, lo=0.0, strict=True, unit="s: control periods"))
-    if len(set(periods)) != len(periods):
-        raise ValueError(f"search.periods has duplicates: {list(periods)}")
-    for i, p in enumerate(periods):            # SimConfig checks the range and the multiple of dt
-        try:
-            cfg.replace(control_period=p)
-        except ValueError as exc:
-            raise ValueError(f"search.periods[{i}] = {p!r} s: {exc}") from None
+    periods = _periods(s, cfg)
     starts = _number("search.starts", s["starts"], 1, 2 ** 20, integer=True)
     if starts % len(periods):
         raise ValueError(f"search.starts ({starts}) must be a multiple of the number of periods ({len(periods)})")

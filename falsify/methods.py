@@ -214,46 +214,50 @@ def _log_jac(Z):
     return lj, 1.0 - 2.0 * s
 
 
+def _mala_evaluate(prob, ev, ratio, period_of, Zc, ok):
+    """MALA's log pi, grad log pi, exact status / event time / margin and the train objective at
+    Zc [starts, D] (rows ``ok`` valid, start i at period ``prob.periods[period_of[i]]``), and
+    the rollouts they cost."""
+    T = prob.tempering
+    n, D = prob.starts, prob.layout.dim
+    lp = np.full(n, -np.inf)
+    g = np.zeros((n, D))
+    st = np.zeros(n, int)
+    tev = np.full(n, np.nan)
+    wm = np.full(n, np.inf)
+    J = np.full(n, np.nan)
+    cost = 0.0
+    for p_i, period in enumerate(prob.periods):
+        rows = np.flatnonzero(period_of == p_i)
+        v = ok[rows]
+        if not v.any():
+            continue
+        Zr = np.where(v[:, None], Zc[rows], Zc[rows][v][:1])      # invalid rows: a valid stand-in
+        Jr, gr = ev.train(period, last_step(prob), Zr)
+        s, t, w = ev.exact(period, Zr)
+        cost += (ratio + 1.0) * int(v.sum())
+        m = np.where(s != 0, np.minimum(Jr, 0.0), Jr)
+        lj, glj = _log_jac(Zr)
+        pos = m > 0
+        lp_r = -np.maximum(m, 0.0) / T + lj
+        g_r = np.where(pos[:, None] & (s == 0)[:, None], -gr / T, 0.0) + glj
+        g_r = np.where(np.isfinite(g_r), g_r, 0.0)
+        r_ok = rows[v]
+        lp[r_ok], g[r_ok], st[r_ok], tev[r_ok], wm[r_ok], J[r_ok] = (
+            lp_r[v], g_r[v], s[v], t[v], w[v], Jr[v])
+    return lp, g, st, tev, wm, J, cost
+
+
 def mala_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None, log=print,
                 rollouts: Rollouts | None = None) -> Trace:
     """MALA chains on p0(x) exp(-[m]_+ / T) (module docstring)."""
     ev = rollouts or Rollouts(prob, ctrl)
     rng = np.random.default_rng(prob.seed)
     lo, hi = prob.low, prob.high
-    T = prob.tempering
     nP = len(prob.periods)
-    n, D = prob.starts, prob.layout.dim
+    n = prob.starts
     period_of = np.repeat(np.arange(nP), n // nP)
     tr = Trace("mala")
-
-    def evaluate(Zc, ok, k):
-        """log pi, grad log pi, exact status / event time / margin at Zc (rows ``ok`` valid)."""
-        lp = np.full(n, -np.inf)
-        g = np.zeros((n, D))
-        st = np.zeros(n, int)
-        tev = np.full(n, np.nan)
-        wm = np.full(n, np.inf)
-        J = np.full(n, np.nan)
-        cost = 0.0
-        for p_i, period in enumerate(prob.periods):
-            rows = np.flatnonzero(period_of == p_i)
-            v = ok[rows]
-            if not v.any():
-                continue
-            Zr = np.where(v[:, None], Zc[rows], Zc[rows][v][:1])      # invalid rows: a valid stand-in
-            Jr, gr = ev.train(period, last_step(prob), Zr)
-            s, t, w = ev.exact(period, Zr)
-            cost += (ratio + 1.0) * int(v.sum())
-            m = np.where(s != 0, np.minimum(Jr, 0.0), Jr)
-            lj, glj = _log_jac(Zr)
-            pos = m > 0
-            lp_r = -np.maximum(m, 0.0) / T + lj
-            g_r = np.where(pos[:, None] & (s == 0)[:, None], -gr / T, 0.0) + glj
-            g_r = np.where(np.isfinite(g_r), g_r, 0.0)
-            r_ok = rows[v]
-            lp[r_ok], g[r_ok], st[r_ok], tev[r_ok], wm[r_ok], J[r_ok] = (
-                lp_r[v], g_r[v], s[v], t[v], w[v], Jr[v])
-        return lp, g, st, tev, wm, J, cost
 
     def record(Zc, ok, st, tev, J, k, cost_before):
         nf = 0
@@ -265,7 +269,7 @@ def mala_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None, lo
 
     Z = from_box(sample_valid(prob, n, rng), lo, hi)
     ok = np.ones(n, bool)
-    lp, g, st, tev, wm, J, cost = evaluate(Z, ok, 0)
+    lp, g, st, tev, wm, J, cost = _mala_evaluate(prob, ev, ratio, period_of, Z, ok)
     nf = record(Z, ok, st, tev, J, 0, cost)
     tr.add(cost, nf, float(wm.min()))
     eps = np.full(n, prob.step_size)
@@ -277,7 +281,7 @@ def mala_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None, lo
         Zp = mean_f + np.sqrt(2 * eps)[:, None] * xi
         okp = check(prob, to_box(Zp, lo, hi)) == ""
         idle = 0 if okp.any() else idle + 1
-        lpp, gp, stp, tevp, wmp, Jp, cost = evaluate(Zp, okp, k)
+        lpp, gp, stp, tevp, wmp, Jp, cost = _mala_evaluate(prob, ev, ratio, period_of, Zp, okp)
         nf = record(Zp, okp, stp, tevp, Jp, k, _spent(tr) + cost)
         mean_b = Zp + eps[:, None] * gp
         log_q_f = -np.sum((Zp - mean_f) ** 2, axis=1) / (4 * eps)

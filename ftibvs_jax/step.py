@@ -145,7 +145,10 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     (``init_running``); ``ref`` = (obs0, internal0), the valid observation and internal
     state at t = 0 fed to the controller in place of a failed one's.
 
-    Returns (state, running carry, record) with the record of instant k.
+    Returns (state, running carry, record) with the record of instant k. The phases, in
+    order: sense and check the instant's events, command (the law, its range event and the
+    gating of failed scenarios), integrate the period, commit the new state, accumulate
+    the running metrics and the record.
     """
     T = cfg.control_period
     t_k = st.k.astype(sc.robots.h.dtype) * T
@@ -163,6 +166,36 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     alive = active & (st.status != NONFINITE) if cfg.training else (st.status == OK) & active
     ev = _event(tr, margins)
     bad = ~alive if cfg.training else ~alive | (ev != 0)
+    v, w, new_int, aux, ev, go = _command(st, obs, bad, alive, ev, sc, cfg, controller, ref)
+    if cfg.delay > 0:
+        va, wa = st.queue[0, 0], st.queue[0, 1]
+        queue = jnp.concatenate([st.queue[1:], jnp.stack([v, w])[None]], axis=0)
+    else:
+        va, wa, queue = v, w, st.queue
+    newL, newF, new_int, ev, go = _integrate(st, (va, wa, new_int), ev, go, alive, t_k, sc, cfg, controller, ref)
+    new, status, ev, go, fail = _commit(st, (newL, newF, new_int, va, wa, queue, new_key), ev, go, alive, t_k, cfg)
+
+    bd = sc.boundary
+    e_m, e_n = tr.m - bd.m_d, tr.n - bd.n_d
+    run = accumulate(run, st, margins, e_m, e_n, va, wa, go, ev, fail, t_k, sc, cfg)
+    e = jnp.stack([e_m, e_n])
+
+    rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
+           "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
+           "pixel": jnp.stack([tr.m, tr.n]), "error": e, "status": status,
+           # the controls applied from t_k: 0 from the event on (a collision inside the period, or a
+           # delayed command at the event instant, was not kept)
+           "control": jnp.stack([jnp.where(go, va, 0.0), jnp.where(go, wa, 0.0)]),
+           # the scenario's own internal state (a failed one's controller was fed ``ref``)
+           **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
+           "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}
+    return new, run, rec
+
+
+def _command(st, obs, bad, alive, ev, sc, cfg, controller, ref):
+    """The law's command at t_k: a failed or frozen scenario's controller is fed ``ref``;
+    an absurd or non-finite command is an event of its own; failed scenarios get u = 0.
+    Returns (v, w, new internal state, aux, event code, go)."""
     obs_c = _materialize_floats(_where(bad, ref[0], obs))
     int_c = _where(bad, ref[1], st.ctrl)
     if cfg.continuous:   # new_int is the rate of the internal state at t_k (RK4 stage 1)
@@ -185,12 +218,14 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     # Failed or frozen scenarios integrate u = 0 (so nothing non-finite is ever computed).
     v = jnp.where(go, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
     w = jnp.where(go, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
-    if cfg.delay > 0:
-        va, wa = st.queue[0, 0], st.queue[0, 1]
-        queue = jnp.concatenate([st.queue[1:], jnp.stack([v, w])[None]], axis=0)
-    else:
-        va, wa, queue = v, w, st.queue
+    return v, w, new_int, aux, ev, go
 
+
+def _integrate(st, cmd, ev, go, alive, t_k, sc, cfg, controller, ref):
+    """The period [t_k, t_k + T_c]: the leader's schedule and the follower under the held
+    command (va, wa) by S RK4 steps of dt (a collision at any of them is an event), or the
+    closed loop by RK4 for ``continuous``. Returns (leader, follower, internal state, event, go)."""
+    va, wa, new_int = cmd
     S, dt = cfg.substeps, cfg.dt
     i0 = st.k * S
 
@@ -215,6 +250,13 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
     else:
         newL, newF, hit = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower, jnp.asarray(0, jnp.int32)))
         ev = jnp.where(go & (hit != 0), hit, ev)
+    return newL, newF, new_int, ev, go
+
+
+def _commit(st, new_values, ev, go, alive, t_k, cfg):
+    """The state at t_{k+1}: a failed scenario keeps its last finite state, the first event
+    sets the status and event time. Returns (state, status, event, go, fail)."""
+    newL, newF, new_int, va, wa, queue, new_key = new_values
     # The integrated state is checked too (the leader's: a schedule too fast for dt): the
     # scenario ends as nonfinite at t_k and keeps its last finite state, instead of carrying
     # inf/nan into the next instant.
@@ -238,19 +280,4 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
         # values go on after the first event, derivatives do not: the unfrozen law past an
         # event is unstable (its gradient grows ~1e25 in 0.1 s, design §8), so the state after the event and what is accumulated from it are constants
         new = _where(status == OK, new, jax.lax.stop_gradient(new))
-
-    bd = sc.boundary
-    e_m, e_n = tr.m - bd.m_d, tr.n - bd.n_d
-    run = accumulate(run, st, margins, e_m, e_n, va, wa, go, ev, fail, t_k, sc, cfg)
-    e = jnp.stack([e_m, e_n])
-
-    rec = {"t": t_k, "leader": jnp.stack([st.leader.x, st.leader.y, st.leader.th]),
-           "follower": jnp.stack([st.follower.x, st.follower.y, st.follower.th]),
-           "pixel": jnp.stack([tr.m, tr.n]), "error": e, "status": status,
-           # the controls applied from t_k: 0 from the event on (a collision inside the period, or a
-           # delayed command at the event instant, was not kept)
-           "control": jnp.stack([jnp.where(go, va, 0.0), jnp.where(go, wa, 0.0)]),
-           # the scenario's own internal state (a failed one's controller was fed ``ref``)
-           **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
-           "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}
-    return new, run, rec
+    return new, status, ev, go, fail

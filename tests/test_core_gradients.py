@@ -80,11 +80,11 @@ def test_checkpointed_gradient_equals_plain():
 
 
 def test_gradient_finite_through_failures_in_a_batch():
-    """A batch with a colliding scenario: the batch-mean cost has a finite gradient and
-    the colliding scenario does not change the others' gradients."""
+    """A batch with a failing scenario: the batch-mean cost has a finite gradient and
+    the failing scenario does not change the others' gradients."""
     sc, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=10.0, record_every=0)   # the blind follower collides at 9.78 s
-    bad = sc.replace(gains=sc.gains.replace(k1=np.asarray(1e-9), k2=np.asarray(1e-9)))
+    cfg = cfg.replace(duration=2.0, record_every=0)   # the leader turns 0.6 rad/s faster: fov at 1.29 s
+    bad = sc.replace(leader=sc.leader.replace(omega=sc.leader.omega + 0.6))
     batch = fj.stack([sc, bad])
 
     def cost(K1, batch):

@@ -10,7 +10,7 @@ MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 80
 # known to be longer (each still one reader's unit, or left to split): file:function. An entry
 # that is no longer long fails the test, so the list only shrinks.
-LONG = {"ftibvs_jax/step.py:step", "ftibvs_jax/validation.py:_checks"}
+LONG = {"ftibvs_jax/validation.py:_checks"}   # one flat list of the checks, in the order they are reported
 
 
 def _files(root: Path = ROOT):

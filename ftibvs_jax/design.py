@@ -253,6 +253,11 @@ def _box(v: dict, m_min, m_max, n_min, n_max, allow_below_collision: bool, notes
             notes.append(f"n_min = {n_min:g} px is below the collision bound {n_coll:.4f} px: the box (10) no longer "
                          f"implies d_lf >= r_l + r_f (the simulator still checks d_lf, event collision_leader)")
     n_max = min(height, n0) if n_max is None else _num("n_max", n_max)
+    if n_min >= n_max and n_coll >= n_max:
+        raise ValueError(f"the collision bound of (10), n0 - a_n h / (r_l + r_f) = {n_coll:.6g} px, leaves no row "
+                         f"below n_max = {n_max:g} px: the robots' radii r_l + r_f = {v['r_l'] + v['r_f']:.6g} m are "
+                         f"too large for h = {v['h']:g} m and a_n = {v['a_n']:g} px (choose smaller r_l, r_f or a "
+                         f"larger n_max)")
     if not 0 <= n_min < n_max <= height:
         raise ValueError(f"n_min, n_max must satisfy 0 <= n_min < n_max <= height = {height:g} px, "
                          f"got {n_min:g}, {n_max:g}")

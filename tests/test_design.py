@@ -117,6 +117,7 @@ def test_assumption3_failures_say_what_to_move():
     ({"beta0": [-480, 160, 5, 40]}, r"beta_nL\(0\) < 0 < beta_nH\(0\)"),
     ({"h": 0}, r"h must be a finite number > 0"),
     ({"n_max": 500}, r"n_min, n_max must satisfy"),
+    ({"r_l": 1e30, "n_min": None}, r"collision bound .* leaves no row below n_max .* r_l \+ r_f = 1e\+30 m are too large"),
     ({"m0": 700}, r"m0 must lie inside the image"),
     ({"delta3": 1.0}, r"unknown argument"),
     ({"follower0": [0, 0]}, r"give both leader0 and follower0"),

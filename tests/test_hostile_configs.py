@@ -132,6 +132,7 @@ def test_scalar_or_string_bounds(kind, path, value, words):
     ("tune", ("params", "bounds", "K1"), ["0.05", "100"], ["params.bounds.K1[0]"]),
     ("tune", ("objective", "normalise"), "yes", ["objective.normalise", "true or false"]),
     ("tune", ("cmaes", "seed"), 2 ** 70, ["cmaes.seed", "[0, 2^32 - 1]"]),
+    ("tune", ("cmaes", "popsize"), 2 ** 62, ["cmaes.popsize", "<= 100000"]),
     ("tune", ("train", "seed"), "3", ["train", "seed"]),
     ("tune", ("train", "vary", "robots.h", "high"), True, ["vary.robots.h.high"]),
     ("falsify", ("bounds", "robots.h", "low"), "0.25", ["bounds.robots.h.low", "numeric"]),

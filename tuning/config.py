@@ -187,7 +187,7 @@ def _check_cmaes(cfg):
         raise ValueError(f"cmaes.enabled must be true or false, got {c['enabled']!r}")
     for k in ("sigma0", "budget_factor"):
         check_number(f"cmaes.{k}", c[k], lo=0.0, strict=True)
-    check_number("cmaes.popsize", c["popsize"], lo=0, integer=True, note=" (0 = pycma's default 4 + 3 ln D)")
+    check_number("cmaes.popsize", c["popsize"], lo=0, hi=10 ** 5, integer=True, note=" (0 = pycma's default 4 + 3 ln D)")
     if c["popsize"] == 1:
         raise ValueError("cmaes.popsize must be 0 (pycma's default 4 + 3 ln D) or >= 2, got 1")
     checks.seed("cmaes.seed", c["seed"])

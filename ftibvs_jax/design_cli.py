@@ -185,6 +185,11 @@ def _values(args, src: dict, fw: str) -> dict:
             vals["m_d"], vals["n_d"] = desired_pixel(*args.desired_at, **{k: vals[k] for k in (
                 "a_m", "a_n", "m0", "n0", "h")})
     missing = sorted({_FLAGS[k] for k, v in vals.items() if v is None})
+    if missing and src:   # a --from scenario that lacks them: name its missing fields
+        table = lambda k: "camera" if k in ("a_m", "a_n", "m0", "n0", "width", "height") else \
+            "robots" if k in ("r_l", "r_f", "h") else "boundary"
+        fields = sorted(f"{table(k)}.{k}" for k, v in vals.items() if v is None)
+        raise ValueError(f"{fw} lacks {', '.join(fields)}: give {', '.join(missing)}")
     if missing:
         raise ValueError(f"ftibvs design needs {', '.join(missing)} (or --from SCENARIO to take them from a file)")
     return vals

@@ -197,3 +197,14 @@ def test_cli_checks_assumption3_at_the_base_scenarios_start(tmp_path, capsys):
     assert cli.main(["design", "--from", "case1", "--n-min", "175", "--base", "case2",
                      "--follower0", "5.3084", "4.0", "0", "--out", str(out2)]) == 1
     assert "inside obstacle 0" in capsys.readouterr().out and not out2.exists()
+
+
+def test_a_from_scenario_missing_fields_names_them(tmp_path, capsys):
+    """--from a scenario whose [boundary] lost its numbers: the error names the file's missing
+    fields and the flags that give them (it used to ask for '--from SCENARIO', already given)."""
+    p = tmp_path / "no_boundary.toml"
+    p.write_text('name = "x"\n[camera]\na_m = 600.0\na_n = 600.0\nm0 = 320.0\nn0 = 240.0\n'
+                 '[robots]\nr_l = 0.3\nr_f = 0.4\nh = 0.2\n[boundary]\n')
+    assert cli.main(["design", "--from", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert f"--from {p} lacks boundary.beta_inf_m" in err and "give --beta-inf" in err and "(or --from" not in err

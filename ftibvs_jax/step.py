@@ -31,7 +31,10 @@ kernels. Three things broke that, and the step is written so they cannot happen:
    exact division by a runtime 1) makes it be computed once and stored. It is applied at
    the stage boundaries: sensed pixel and body-frame position, event margins, the selected
    obstacle per side and the activation terms, u of (36), the controller's outputs and new
-   internal state, the RK4 rotation factors.
+   internal state, the RK4 rotation factors, and the integrated poses. The last one is the
+   costliest to miss: the poses' finiteness decides ``go``, which every state and metric
+   update reads, so unstored poses put the whole RK4 step into ~40 kernels (issue 22:
+   half the Case II throughput; the guard is the step's total op count).
 3. A [B, k] array with a short minor axis (u_prev as [2] did this) cannot be vectorised
    along B: carry such values as k separate [B] scalars.
 Also: ``jnp.searchsorted`` defaults to a binary search that is a while loop per call; the
@@ -257,6 +260,10 @@ def _commit(st, new_values, ev, go, alive, t_k, cfg):
     """The state at t_{k+1}: a failed scenario keeps its last finite state, the first event
     sets the status and event time. Returns (state, status, event, go, fail)."""
     newL, newF, new_int, va, wa, queue, new_key = new_values
+    # Stored once (rule 2): the finiteness test below decides ``go``, which every state and
+    # running-metric update reads; unstored, XLA:CPU recomputed the RK4 step (~130 ops) in
+    # each of those ~40 kernels (benchmarks/hlo_fusions.py).
+    newL, newF = _materialize_floats((newL, newF))
     # The integrated state is checked too (the leader's: a schedule too fast for dt): the
     # scenario ends as nonfinite at t_k and keeps its last finite state, instead of carrying
     # inf/nan into the next instant.

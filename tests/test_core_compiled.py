@@ -18,6 +18,11 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MAX_FUSION_OPS = 260
+# All fusions of one Case II step together (the program at B = 256): 5,211 ops when every
+# value read by many kernels is stored once (design §4, rule 2); 9,540 when the new poses
+# were not, and their RK4 step (~130 ops) was recomputed in each of ~40 state and metric
+# updates (half the throughput). A producer chain duplicated again shows here first.
+MAX_TOTAL_OPS = 6500
 
 _SCRIPT = """
 import json, shutil
@@ -39,6 +44,8 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
     assert len(rows) > 20                      # the dump was read (a test that cannot fail is a defect)
     big = max(rows, key=lambda x: x[1])
     assert big[1] <= MAX_FUSION_OPS, f"fusion {big[0]} has {big[1]} ops (duplicated chains?)"
+    total = sum(k for _, k, _, _ in rows)
+    assert total <= MAX_TOTAL_OPS, f"the step's fusions hold {total} ops (> {MAX_TOTAL_OPS}): a shared value is recomputed in its consumers"
     outlined = [(n, k) for n, k, v, o in rows if o > 0]
     assert not outlined, f"fusions with outlined per-element functions (scalar code): {outlined}"
     scalar = [(n, k) for n, k, v, o in rows if v == 0 and k >= 60]

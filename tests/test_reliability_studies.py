@@ -261,7 +261,7 @@ TUNE = tomllib.loads((ROOT / "tuning" / "configs" / "case1_tracking.toml").read_
     ("optimizer", "clip", True, r"optimizer.clip must be a finite number"),
     ("optimizer", "warmup", 1.5, r"optimizer.warmup must be an integer >= 0"),
     ("optimizer", "iters", "10", r"optimizer.iters must be an integer >= 1"),
-    ("cmaes", "popsize", -5, r"cmaes.popsize must be an integer >= 0 \(0 = pycma's default"),
+    ("cmaes", "popsize", -5, r"cmaes.popsize must be an integer >= 0 and <= 100000 \(0 = pycma's default"),
     ("cmaes", "popsize", "8", r"cmaes.popsize must be an integer"),
     ("cmaes", "sigma0", "big", r"cmaes.sigma0 must be a finite number > 0.0, got 'big'"),
     ("cmaes", "enabled", "false", r"cmaes.enabled must be true or false"),

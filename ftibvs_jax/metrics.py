@@ -204,8 +204,13 @@ def normalised_margins(run):
     """[..., 5] margins divided by ``MARGIN_SCALES`` (MARGIN_NAMES order), capped at
     ``PENALTY_CAP``; an absent margin (inf: no obstacle) is the cap. Finite always, and so
     is its gradient (double where)."""
-    xp = _xp(run.mins)
-    x = run.mins / xp.asarray(MARGIN_SCALES, run.mins.dtype)
+    return _normalised(run.mins)
+
+
+def _normalised(mins):
+    """[..., 5] raw margin minima over ``MARGIN_SCALES``, capped at ``PENALTY_CAP`` (inf: the cap)."""
+    xp = _xp(mins)
+    x = mins / xp.asarray(MARGIN_SCALES, mins.dtype)
     fin = xp.isfinite(x)
     return xp.minimum(xp.where(fin, xp.where(fin, x, 0.0), PENALTY_CAP), PENALTY_CAP)
 
@@ -216,10 +221,7 @@ def window_margins(run):
     ``normalised_margins`` (a window without ok instants, or an absent margin: the cap)."""
     if run.windows is None:
         raise ValueError("the run carries no window margins: set sim.margin_windows > 0 (time windows)")
-    xp = _xp(run.windows)
-    x = run.windows / xp.asarray(MARGIN_SCALES, run.windows.dtype)
-    fin = xp.isfinite(x)
-    return xp.minimum(xp.where(fin, xp.where(fin, x, 0.0), PENALTY_CAP), PENALTY_CAP)
+    return _normalised(run.windows)
 
 
 def time_softmin_margins(run, control_period):

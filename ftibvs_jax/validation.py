@@ -8,6 +8,8 @@ fields named in ``cfg.implausible``.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,15 +29,18 @@ _POSITIVE = ([("camera", k) for k in ("a_m", "a_n")] + [("camera_model", k) for 
 _BETA = ("beta_mL", "beta_mH", "beta_nL", "beta_nH")
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _sensed(sc: Scenario, cfg0: SimConfig):
+    return jax.vmap(lambda s: _sense(init_state(s, cfg0, DEFAULT_CONTROLLER), s, cfg0, None)[1])(sc)
+
+
 def _initial_truth(sc: Scenario, cfg: SimConfig):
-    """What the sensors read at t = 0, for every scenario of the batch (eager vmap)."""
+    """What the sensors read at t = 0, for every scenario of the batch (one small compiled
+    program per config and batch shape: the eager vmap took 0.1 s of every 4096-scenario
+    ``simulate_batch``, a third of a short chunk's time)."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     sc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc)
-    cfg0 = cfg.replace(noise=False)
-
-    def one(s):
-        return _sense(init_state(s, cfg0, DEFAULT_CONTROLLER), s, cfg0, None)[1]
-    tr = jax.vmap(one)(sc)
+    tr = _sensed(sc, cfg.replace(noise=False))
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), tr)
 
 

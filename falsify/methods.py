@@ -131,6 +131,17 @@ def _spent(tr: Trace) -> float:
     return tr.rollouts[-1] if tr.rollouts else 0.0
 
 
+def _starts(prob: FalsifyProblem, ctrl, rollouts):
+    """What the many-start searches begin with: the rollout counter, the seeded generator,
+    each start's control period (equal shares, in order) and the starts themselves (valid
+    points of the box, in its logit coordinates)."""
+    ev = rollouts or Rollouts(prob, ctrl)
+    rng = np.random.default_rng(prob.seed)
+    n = prob.starts
+    period_of = np.repeat(np.arange(len(prob.periods)), n // len(prob.periods))
+    return ev, rng, period_of, from_box(sample_valid(prob, n, rng), prob.low, prob.high)
+
+
 # --------------------------------------------------------------------------------------
 # many-start descent with restarts
 # --------------------------------------------------------------------------------------
@@ -138,13 +149,8 @@ def descent_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None,
                    rollouts: Rollouts | None = None) -> Trace:
     """Many-start Adam on the training-mode J with restarts (module docstring)."""
     import optax
-    ev = rollouts or Rollouts(prob, ctrl)
-    rng = np.random.default_rng(prob.seed)
-    lo, hi = prob.low, prob.high
-    nP = len(prob.periods)
-    n = prob.starts
-    Z = from_box(sample_valid(prob, n, rng), lo, hi)
-    period_of = np.repeat(np.arange(nP), n // nP)
+    ev, rng, period_of, Z = _starts(prob, ctrl, rollouts)
+    lo, hi, n = prob.low, prob.high, prob.starts
     opt = optax.adam(prob.lr)
     ostate = opt.init(jnp.asarray(Z))
     best = np.full(n, np.inf)
@@ -251,12 +257,8 @@ def _mala_evaluate(prob, ev, ratio, period_of, Zc, ok):
 def mala_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None, log=print,
                 rollouts: Rollouts | None = None) -> Trace:
     """MALA chains on p0(x) exp(-[m]_+ / T) (module docstring)."""
-    ev = rollouts or Rollouts(prob, ctrl)
-    rng = np.random.default_rng(prob.seed)
-    lo, hi = prob.low, prob.high
-    nP = len(prob.periods)
-    n = prob.starts
-    period_of = np.repeat(np.arange(nP), n // nP)
+    ev, rng, period_of, Z = _starts(prob, ctrl, rollouts)
+    lo, hi, n = prob.low, prob.high, prob.starts
     tr = Trace("mala")
 
     def record(Zc, ok, st, tev, J, k, cost_before):
@@ -267,7 +269,6 @@ def mala_search(prob: FalsifyProblem, ratio: float, budget: float, ctrl=None, lo
                                   float(tev[r]), "mala", cost_before, int(r), k, float(J[r])))
         return nf
 
-    Z = from_box(sample_valid(prob, n, rng), lo, hi)
     ok = np.ones(n, bool)
     lp, g, st, tev, wm, J, cost = _mala_evaluate(prob, ev, ratio, period_of, Z, ok)
     nf = record(Z, ok, st, tev, J, 0, cost)

@@ -122,6 +122,7 @@ def main():
     for name, n, ops, vec, outl, src in rows[:a.top]:
         fr = ", ".join(f"{k}:{v}" for k, v in src.most_common(3))
         print(f"{name:32s} {n:5d} {vec:5d} {outl:5d}  {fr:50s} " + ", ".join(f"{k}:{v}" for k, v in ops.most_common(4)))
+    print(f"{len(rows)} fusions, {sum(r[1] for r in rows)} ops in all (tests/test_core_compiled.py caps the total)")
 
 
 if __name__ == "__main__":

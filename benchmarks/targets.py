@@ -69,3 +69,34 @@ def case2_n32_f32():
     cfg = cfg.replace(duration=100 * cfg.control_period, record_every=0, dtype="float32")
     b = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, "float32"), (1024,) + np.shape(x)).copy(), sc)
     return jax.jit(lambda b: jax.vmap(lambda s: fj.rollout(s, cfg)[0].status)(b)), (b,)
+
+
+
+def grad_chunk(name="case2", B=256, K=100, dtype="float64", checkpoint=True, grad=True):
+    """(jitted value_and_grad, (gains, batch)) of bench_grad_memory's loss over K instants
+    (one checkpoint block at K = 100): the reverse pass's kernels; ``grad=False``: the loss."""
+    import jax.numpy as jnp
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    sc, cfg, _ = fj.load(name)
+    cfg = cfg.replace(duration=K * cfg.control_period, record_every=0, dtype=dtype, checkpoint=checkpoint)
+    b = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, dtype), (B,) + np.shape(x)).copy(), sc)
+    f0 = np.asarray(b.robots.follower0).copy()
+    f0[:, 1] += np.random.default_rng(0).uniform(-0.3, 0.3, B)
+    b = b.replace(robots=b.robots.replace(follower0=f0))
+
+    def loss(gains, b):
+        g = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), gains)
+        st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(b.replace(gains=g))
+        return jnp.mean(run.get("ise_m") / 100.0 + run.get("ise_n"))
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc.gains)
+    return jax.jit(jax.value_and_grad(loss) if grad else loss), (gains, b)
+
+
+def case2_grad_f64():
+    return grad_chunk()
+
+
+def case2_loss_f64():
+    """The forward of ``case2_grad_f64``'s loss alone (the ratio's denominator)."""
+    return grad_chunk(grad=False)

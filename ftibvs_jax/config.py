@@ -114,8 +114,9 @@ class SimConfig:
     Attributes: Outputs
       record_every: keep a record every this many control instants (1 <= . <= K), or 0
         for a metrics-only rollout.
-      checkpoint: rematerialise each record block in the backward pass
-        (memory ~ T / record_every + record_every instead of ~ T).
+      checkpoint: rematerialise each record block in the backward pass, and each
+        instant inside it (memory ~ T / record_every + record_every carries instead of ~ T
+        instants' residuals).
       progress: print progress (instants done, rate) to stderr about once a second
         from inside the scan (for long single runs; host callback per block).
       event_time: also carry the differentiable time of a margin event (the zero

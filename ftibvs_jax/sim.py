@@ -133,6 +133,14 @@ def rollout(sc: Scenario, cfg: SimConfig, controller=DEFAULT_CONTROLLER, key=Non
         s2, r2, rec = step(*c, sc, cfg, controller, ref)
         return (s2, r2), (rec if keep else None)
 
+    if cfg.checkpoint:
+        # Two levels (design §8): the reverse pass keeps one carry per block, recomputes the
+        # block keeping one carry per instant, and recomputes each instant inside its own
+        # VJP. Keeping the instant's ~400 residuals instead cost one store kernel each
+        # (Case II: 9.3x the forward against 5.0x, benchmarks/bench_grad_memory.py).
+        # prevent_cse=False: inside a scan there is nothing for it to guard against.
+        inner = jax.checkpoint(inner, prevent_cse=False)
+
     # progress: a host callback on about 200 blocks of the run (a callback per block cost
     # 9x the rollout with record_every = 1), chosen by the block index, which the scan
     # carries as its unbatched input so that under vmap the cond stays a cond

@@ -107,3 +107,30 @@ def test_smoothed_sig_gives_finite_gradient_at_eta_zero():
     assert float(jax.grad(lambda x: sig(x, 0.5))(0.0)) == 0.0          # exact law: subgradient 0
     assert float(jax.grad(lambda x: sig(x, 0.5, 1e-2))(0.0)) == pytest.approx(10.0)  # eps^-1/2
     assert float(jax.grad(lambda x: sig(x, 1.5))(0.0)) == 0.0
+
+
+def _remat_depths(jaxpr, depth=0):
+    """Nesting depth of every jax.checkpoint (its primitive, ``remat_p``) in a jaxpr."""
+    from jax._src.ad_checkpoint import remat_p     # no public name for the primitive
+    out = []
+    for eq in jaxpr.eqns:
+        d = depth + (eq.primitive is remat_p)
+        if d > depth:
+            out.append(d)
+        for v in eq.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    out += _remat_depths(inner, d)
+    return out
+
+
+def test_checkpoint_rematerialises_blocks_and_instants():
+    """``checkpoint = true`` nests two jax.checkpoint levels: the block and, inside its scan,
+    the instant (so the reverse pass keeps carries, not each instant's ~400 residuals:
+    design §8). Without the inner level the depths are [1]; without checkpointing []."""
+    sc, cfg, _ = fj.load("case2")
+    for ck, want in ((True, [1, 2]), (False, [])):
+        c = cfg.replace(duration=0.05, record_every=0, checkpoint=ck)
+        jx = jax.make_jaxpr(lambda s: fj.rollout(s, c)[1])(sc)
+        assert sorted(set(_remat_depths(jx.jaxpr))) == want

@@ -4,14 +4,18 @@ A gradient of a tracking cost with respect to the gains over K control instants
 for B scenarios (Case I, or ``--scenario case2`` with obstacles active part of the time;
 float64, dt = T_c = 1e-2 s, metrics-only rollout),
 with a plain scan and with the checkpointed scan (``SimConfig.checkpoint``:
-each block of 100 instants is rematerialised in the backward pass). ``fwdmode4`` is forward-mode
-differentiation (jacfwd) with respect to the 4 entries of K1, K2 only. Every
+each block of 100 instants, and each instant inside it, rematerialised in the backward pass).
+Forward mode with respect to the first D of the 13 gain entries (K1, K2, gamma1, ...):
+``jvpD`` (e.g. ``jvp1``, ``jvp4``) with ``fj.forward_jacobian`` (one JVP per entry in
+sequence), ``jacfwd4`` with ``jax.jacfwd`` (all 4 directions at once). Every
 variant runs in its own subprocess so its peak RSS (``ru_maxrss`` of the child)
 is its own; the table prints compile time, run time (best of ``--repeat``) and
 peak RSS, and the ratio of each gradient's run time to the forward's.
 
     PYTHONPATH=. python3 benchmarks/bench_grad_memory.py            # T=20000, B=256
     PYTHONPATH=. python3 benchmarks/bench_grad_memory.py --steps 2000 --batch 32 --variants fwd,ckpt
+    PYTHONPATH=. python3 benchmarks/bench_grad_memory.py --scenario case2 --steps 2000 \
+        --variants fwd,ckpt,jvp1,jvp2,jvp4,jacfwd4     # the forward/reverse crossover in D
 
 The plain variant needs ~10 GB at the default size: never run it in tests.
 """
@@ -25,7 +29,11 @@ import subprocess
 import sys
 import time
 
-VARIANTS = ("fwd", "ckpt", "plain", "fwdmode4")
+VARIANTS = ("fwd", "ckpt", "plain", "jacfwd4", "jvpD (D = 1..13)")
+
+
+def _known(v: str) -> bool:
+    return v in VARIANTS[:4] or (v.startswith("jvp") and v[3:].isdigit() and 1 <= int(v[3:]) <= 13)
 
 
 def child(variant: str, steps: int, batch: int, repeat: int, scenario: str = "case1") -> dict:
@@ -54,13 +62,20 @@ def child(variant: str, steps: int, batch: int, repeat: int, scenario: str = "ca
 
     if variant == "fwd":
         fn = jax.jit(loss)
-    elif variant == "fwdmode4":
-        # forward mode (jacfwd) over the 4 entries of K1, K2: no residuals, memory ~ forward
-        def loss4(k, sc_b, gains):
-            return loss(gains.replace(K1=k[:2], K2=k[2:]), sc_b)
-        jf = jax.jacfwd(loss4)
-        g_all = jax.tree_util.tree_map(jnp.asarray, sc.gains)
-        fn = jax.jit(lambda gains, sc_b: (loss(gains, sc_b), jf(jnp.concatenate([gains.K1, gains.K2]), sc_b, gains)))
+    elif variant == "jacfwd4" or variant.startswith("jvp"):
+        # forward mode over the first D gain entries: no residuals, memory ~ forward
+        from jax.flatten_util import ravel_pytree
+        D = 4 if variant == "jacfwd4" else int(variant[3:])
+        jac = jax.jacfwd if variant == "jacfwd4" else fj.forward_jacobian
+
+        def fn(gains, sc_b):
+            flat, unravel = ravel_pytree(gains)
+            def lossD(th):                     # the loss as aux: no extra forward for the value
+                v = loss(unravel(jnp.concatenate([th, flat[D:]])), sc_b)
+                return v, v
+            g, v = jac(lossD, has_aux=True)(flat[:D])
+            return v, g
+        fn = jax.jit(fn)
     else:
         fn = jax.jit(jax.value_and_grad(loss))
     gains = jax.tree_util.tree_map(jnp.asarray, sc.gains)
@@ -119,7 +134,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20000, help="control instants K (dt = 1e-2 s)")
     ap.add_argument("--batch", type=int, default=256, help="scenarios B")
     ap.add_argument("--repeat", type=int, default=2, help="timed runs after the first (best kept)")
-    ap.add_argument("--variants", default="fwd,ckpt,plain,fwdmode4", help=f"comma list of {VARIANTS}")
+    ap.add_argument("--variants", default="fwd,ckpt,plain,jacfwd4", help=f"comma list of {VARIANTS}")
     ap.add_argument("--scenario", default="case1", help="case1, or case2 (obstacles active part of the time)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -129,7 +144,7 @@ def main(argv=None):
         return 0
     rows = []
     for v in a.variants.split(","):
-        if v not in VARIANTS:
+        if not _known(v):
             raise ValueError(f"unknown variant {v!r}; allowed: {VARIANTS}")
         r = run_variant(v, a.steps, a.batch, a.repeat, a.scenario)
         rows.append(r)

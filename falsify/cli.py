@@ -40,6 +40,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from ftibvs_jax.autodiff import resolve_grad_mode
+
 from .figures import plot_comparison, redraw  # noqa: F401 (falsify.cli.redraw: documented)
 
 
@@ -63,8 +65,10 @@ def run(prob, out_dir, log=print, figures=None, baseline=None, config=None, gall
     claim_folder(out, "falsify", None, {"name": prob.name, "config": config, "seed": prob.seed})
     figures = prob.figures if figures is None else figures
     baseline = prob.baseline if baseline is None else baseline
+    mode = resolve_grad_mode(prob.grad_mode, prob.layout.dim)
     log(f"{prob.name}: {prob.layout.dim} searched parameters, search {prob.method}, {prob.starts} starts x "
-        f"{prob.steps} steps, periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {prob.grad_mode} gradients")
+        f"{prob.steps} steps, periods {list(prob.periods)}, surrogate: {_surrogate(prob)}, {mode} gradients"
+        + (" (auto)" if prob.grad_mode == "auto" else ""))
     t0 = time.perf_counter()
     ratio, timing = _cost_ratio(prob, log)
     traces, walls = _search_and_baseline(prob, ratio, baseline, log)
@@ -186,7 +190,7 @@ def _summary(prob, traces, walls, rows, saved, modes, ratio, timing, config, t0)
     return {"name": prob.name, "description": prob.description, "parameters": list(prob.layout.names),
             "low": list(prob.layout.low), "high": list(prob.layout.high), "periods": list(prob.periods),
             "duration": prob.cfg.duration, "dt": prob.cfg.dt, "starts": prob.starts, "steps": prob.steps,
-            "lr": prob.lr, "surrogate": _surrogate(prob), "grad_mode": prob.grad_mode,
+            "lr": prob.lr, "surrogate": _surrogate(prob), "grad_mode": resolve_grad_mode(prob.grad_mode, prob.layout.dim),
             "cost_ratio": ratio, "timing": timing, "feasible_fraction": feasibility(prob),
             "method": method, "budget": traces[0].rollouts[-1] if traces[0].rollouts else 0.0,
             method: _per_method(prob, traces[0], walls[0], rows),

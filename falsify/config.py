@@ -30,7 +30,7 @@ TOP_KEYS = {"name", "description", "base", "seed", "sim", "bounds", "assumptions
 # the search's surrogate when a config has no [surrogate] / [continuation] table
 DEFAULT_SURROGATE = {"smooth_sig": 0.01}
 SEARCH_KEYS = {"starts": 16, "steps": 20, "lr": 0.1, "periods": None,
-               "grad_mode": "reverse", "objective": "hard", "temperature": 0.1, "backtrack": 4,
+               "grad_mode": "auto", "objective": "hard", "temperature": 0.1, "backtrack": 4,
                "restart": True, "method": "gradient", "budget": 0,
                # descent (falsify.methods): restart a start whose best J improved < min_improve in patience steps
                # a failed start restarts at its failure + N(0, restart_jitter^2) in logit units (0: a fresh draw)
@@ -49,7 +49,7 @@ METHODS = ("gradient", "descent", "mala", "cem", "random")
 ASSUMPTION_KEYS = {"clearance": 0.0, "separation": None, "path_step": 0.05}
 BASELINE_KEYS = {"enabled": True, "ratio": 0.0}
 OUTPUT_KEYS = {"figures": True, "max_saved": 12, "gallery": False, "gallery_radius": 0.1}
-GRAD_MODES = ("reverse", "forward")
+GRAD_MODES = fj.autodiff.GRAD_MODES
 
 
 # --------------------------------------------------------------------------------------

@@ -106,10 +106,10 @@ def _programs(cfg: fj.SimConfig, layout: Layout, tau: float, mode: str, objectiv
         J = smooth_margin(run, cfg.control_period, tau, objective, window_tau)
         return J, (J, st.status, st.event_time, run)
 
-    if mode == "reverse":
+    if fj.autodiff.resolve_grad_mode(mode, len(layout.low)) == "reverse":
         vg = jax.grad(one, has_aux=True)
     else:
-        vg = jax.jacfwd(one, has_aux=True)
+        vg = fj.forward_jacobian(one, has_aux=True)
     grad = jax.jit(jax.vmap(vg, in_axes=(0, None, None)))
     fwd = jax.jit(jax.vmap(lambda z, b, c: one(z, b, c)[1], in_axes=(0, None, None)))
     return grad, fwd

@@ -33,6 +33,7 @@ from .validation import check_batch, validate_batch, validate_scenario
 from .api import Result, simulate, simulate_batch, stack
 from .io import to_frame
 from .gradcheck import grad_check
+from .autodiff import forward_jacobian
 from .paths import leader_from_curvature, leader_from_waypoints, obstacles_along_path
 
 __all__ = [
@@ -41,6 +42,6 @@ __all__ = [
     "dumps", "load", "read_toml", "unbatched", "STATUS_NAMES", "Running", "SimState", "init_state",
     "rollout", "validate_scenario", "check_batch", "validate_batch", "Result", "simulate",
     "simulate_batch", "stack", "baselines", "io", "metrics", "study", "with_gains", "read_gains", "gain_names",
-    "to_frame", "use_cpu_cores", "cpu_cores", "grad_check", "leader_from_waypoints", "leader_from_curvature",
+    "to_frame", "use_cpu_cores", "cpu_cores", "grad_check", "forward_jacobian", "leader_from_waypoints", "leader_from_curvature",
     "obstacles_along_path",
 ]

@@ -49,7 +49,7 @@ class TuneConfig:
 
     def optimizer(self) -> dict:
         d = {"name": "adam", "lr": 0.05, "schedule": "cosine", "clip": 1.0, "iters": 40,
-             "grad_mode": "reverse", "checkpoint_every": 1, "warmup": 0, "decay": 0.1,
+             "grad_mode": "auto", "checkpoint_every": 1, "warmup": 0, "decay": 0.1,
              "weight_decay": 1e-4, "momentum": 0.9, "progress": True, "cost_ratio": 0.0}
         d.update(self.section("optimizer"))
         return d

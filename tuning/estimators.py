@@ -40,6 +40,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+import ftibvs_jax as fj
+
 ESTIMATORS = ("mean", "clip", "normalise", "log", "median_of_means")
 MIXES = ("alpha", "zo", "fixed")
 ZO_LAWS = ("exact", "train")
@@ -77,19 +79,18 @@ class Estimator:
 def per_scenario(obj, mode: str = "reverse"):
     """f(theta, base_gains, batch, scales, keys, controller) -> (costs [B], info, G [B, D]):
     every scenario's cost and gradient from one vmapped pass (reverse: vmap of grad, the
-    cost of one batched backward; forward: vmap of jacfwd)."""
+    cost of one batched backward; forward: vmap of fj.forward_jacobian)."""
 
     def one(theta, base_gains, sc, scales, key, controller):
         f = lambda th: obj.scenario_cost(th, base_gains, sc, scales, key, controller)
-        if mode == "reverse":
+        m = fj.autodiff.resolve_grad_mode(mode, theta.size)
+        if m == "reverse":
             (c, info), g = jax.value_and_grad(f, has_aux=True)(theta)
-        elif mode == "forward":
+        else:
             def with_aux(th):
                 r = f(th)
                 return r[0], r
-            g, (c, info) = jax.jacfwd(with_aux, has_aux=True)(theta)
-        else:
-            raise ValueError(f"optimizer.grad_mode must be 'reverse' or 'forward', got {mode!r}")
+            g, (c, info) = fj.forward_jacobian(with_aux, has_aux=True)(theta)
         return c, info, g
 
     def f(theta, base_gains, batch, scales, keys, controller):

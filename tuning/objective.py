@@ -33,7 +33,7 @@ from ftibvs_jax.sim import DEFAULT_CONTROLLER
 from .params import ParamSpec
 
 WEIGHT_KEYS = INT_KEYS + ("fail",)
-GRAD_MODES = ("reverse", "forward")
+GRAD_MODES = fj.autodiff.GRAD_MODES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,11 +166,17 @@ def population_fn(obj: Objective):
 def value_and_grad(obj: Objective, mode: str = "reverse"):
     """f(theta, base_gains, batch, scales, keys[, controller]) -> ((loss, info), grad [D]).
 
-    mode "reverse": reverse mode (cost independent of D, memory bounded by the
-    checkpointed scan, ``SimConfig.checkpoint``); "forward": forward mode (jacfwd: cost
-    ~ D tangents carried with the primal, memory independent of the horizon; cheaper
-    than reverse for D <= 4 on CPU here, see benchmarks/bench_grad_memory.py).
+    mode "reverse": reverse mode (cost independent of D, ~5 forward evaluations with the
+    checkpointed scan, ``SimConfig.checkpoint``, memory bounded by it); "forward": forward
+    mode (``fj.forward_jacobian``: one JVP per parameter, ~1.3-1.5 forward evaluations
+    each, memory independent of the horizon; the cheaper one for D <= 3 on CPU, see
+    benchmarks/bench_grad_memory.py); "auto": forward up to ``fj.autodiff.FORWARD_MAX_PARAMS``
+    parameters, reverse above (decided when traced, from theta's size).
     """
+    if mode == "auto":
+        def f(theta, *a):
+            return value_and_grad(obj, fj.autodiff.resolve_grad_mode(mode, theta.size))(theta, *a)
+        return f
     if mode == "reverse":
         return jax.value_and_grad(obj.loss, has_aux=True)
     if mode == "forward":
@@ -179,7 +185,7 @@ def value_and_grad(obj: Objective, mode: str = "reverse"):
             def g(th):
                 l, info = obj.loss(th, *a)
                 return l, (l, info)
-            jac, aux = jax.jacfwd(g, has_aux=True)(theta)
+            jac, aux = fj.forward_jacobian(g, has_aux=True)(theta)
             return aux, jac
         return f
     raise ValueError(f"optimizer.grad_mode must be one of {GRAD_MODES}, got {mode!r}")

@@ -11,10 +11,14 @@ Each dtype runs in its own process (float64 needs x64, which the float32 program
 see); inside it the contenders run in interleaved rounds and the best round of each is kept,
 so the ratios printed at the end compare runs that saw the same machine load. With
 ``--alldev`` a second table shards the batch over all devices (on CPU one per core:
-``--xla_force_host_platform_device_count``; a subprocess).
+``--xla_force_host_platform_device_count``; a subprocess). ``--reference DIR`` adds a
+hand-fused JAX step of the same equations (a folder with a ``run.py`` whose ``_jax_roll(dtype,
+B, K)`` returns (jitted fn, args), such as the speed reference this project was measured
+against; not part of the repository) to the one-device rounds: column "fused ref".
 
     PYTHONPATH=. python benchmarks/bench_rollout.py                  # B = 4096, f32 and f64
     PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 256 4096 32768 --alldev
+    PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 4096 --alldev --reference ../shared/perf-reference
     PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 4096 65536 1048576 --no-numpy   # a GPU
 """
 from __future__ import annotations
@@ -36,7 +40,7 @@ def _steps(B, base, scale):
     return max(20, int(base * scale * min(1.0, 4096 / B)))
 
 
-def _contenders(B, dtype, scale, numpy_, numba_, alldev):
+def _contenders(B, dtype, scale, numpy_, numba_, alldev, reference=None):
     """{name: (callable that runs K instants, K)}, each compiled and run once."""
     import jax
     import numpy as np
@@ -48,6 +52,14 @@ def _contenders(B, dtype, scale, numpy_, numba_, alldev):
         fn, args = (targets.sharded_chunk if alldev else targets.chunk)(name, B=B, K=K, dtype=dtype)
         jax.block_until_ready(fn(*args))
         out[f"jax {name}"] = ((lambda fn=fn, args=args: jax.block_until_ready(fn(*args))), K)
+    if reference and not alldev:
+        import importlib.util
+        spec = importlib.util.spec_from_file_location("fused_reference_run", Path(reference) / "run.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        fn, args = mod._jax_roll(np.dtype(dtype).type, B, K)
+        jax.block_until_ready(fn(*args))
+        out["fused ref"] = ((lambda fn=fn, args=args: jax.block_until_ready(fn(*args))), K)
     if alldev:      # the public API's default (devices.py): fj.simulate_batch, validated, every device
         import ftibvs_jax as fj
         sc, cfg, _ = fj.load("case2")
@@ -74,14 +86,14 @@ def _contenders(B, dtype, scale, numpy_, numba_, alldev):
     return out
 
 
-def worker(sizes, dtype, scale, rounds, numpy_, numba_, alldev):
+def worker(sizes, dtype, scale, rounds, numpy_, numba_, alldev, reference=None):
     """{"dtype:B:name": M scenario-steps/s} for one dtype, interleaved rounds."""
     import jax
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     res = {}
     for B in sizes:
-        cont = _contenders(B, dtype, scale, numpy_, numba_, alldev)
+        cont = _contenders(B, dtype, scale, numpy_, numba_, alldev, reference)
         best = {k: 0.0 for k in cont}
         for _ in range(rounds):
             for name, (run, K) in cont.items():
@@ -99,6 +111,7 @@ def _spawn(args, dtype, n_dev=None):
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n_dev}").strip()
     cmd = [sys.executable, __file__, "--worker", dtype, "--sizes", *map(str, args.sizes),
            "--steps-scale", str(args.steps_scale), "--rounds", str(args.rounds)]
+    cmd += ["--reference", args.reference] * bool(args.reference and not n_dev)
     cmd += ["--no-numpy"] * args.no_numpy + ["--no-numba"] * args.no_numba + ["--alldev"] * bool(n_dev)
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
@@ -112,9 +125,11 @@ def _table(res, sizes, dtypes, title):
     names = ["jax case2", "jax case1", "numba case2", "numpy case2"]
     if any(":api case2" in k for k in res):
         names += ["api case2", "api-noval case2"]
+    fused = any(":fused ref" in k for k in res)
+    names += ["fused ref"] * fused
     print(title)
     hdr = (f"{'dtype':8s} {'B':>8s} " + " ".join(f"{n:>12s}" for n in names)
-           + f" {'case2/numba':>12s} {'case2/case1':>12s} {'case2/numpy':>12s}")
+           + f" {'case2/numba':>12s} {'case2/case1':>12s} {'case2/numpy':>12s}" + f" {'case2/fused':>12s}" * fused)
     print(hdr)
     print("-" * len(hdr))
     nan = float("nan")
@@ -123,7 +138,8 @@ def _table(res, sizes, dtypes, title):
             v = {n: res.get(f"{dt}:{B}:{n}", nan) for n in names}
             c2 = v["jax case2"]
             print(f"{dt:8s} {B:8d} " + " ".join(f"{v[n]:12.2f}" for n in names)
-                  + f" {c2 / v['numba case2']:12.2f} {c2 / v['jax case1']:12.2f} {c2 / v['numpy case2']:12.1f}")
+                  + f" {c2 / v['numba case2']:12.2f} {c2 / v['jax case1']:12.2f} {c2 / v['numpy case2']:12.1f}"
+                  + (f" {c2 / v['fused ref']:12.2f}" if fused else ""))
 
 
 def main(argv=None):
@@ -135,11 +151,13 @@ def main(argv=None):
     ap.add_argument("--no-numpy", action="store_true")
     ap.add_argument("--no-numba", action="store_true")
     ap.add_argument("--alldev", action="store_true", help="also shard over all devices (cores on CPU)")
+    ap.add_argument("--reference", default=None, metavar="DIR",
+                    help="also time a hand-fused step from DIR/run.py (_jax_roll) on one device")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
         print("RESULT " + json.dumps(worker(a.sizes, a.worker, a.steps_scale, a.rounds,
-                                            not a.no_numpy, not a.no_numba, a.alldev)))
+                                            not a.no_numpy, not a.no_numba, a.alldev, a.reference)))
         return 0
     import jax
     backend = jax.default_backend()

@@ -96,6 +96,47 @@ def fusion_table(dump_dir):
     return sorted(rows, key=lambda r: -r[1])
 
 
+_BYTES = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "f16": 2, "bf16": 2, "pred": 1,
+          "s8": 1, "u8": 1}
+
+
+def _nbytes(shape):
+    """Bytes of an HLO shape string (tuples summed): 'f32[4096,2]{1,0}' -> 32768."""
+    tot = 0
+    for dt, dims in re.findall(r"\b(f64|s64|u64|f32|s32|u32|f16|bf16|pred|s8|u8)\[([\d,]*)\]", shape):
+        n = 1
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        tot += n * _BYTES[dt]
+    return tot
+
+
+def traffic(dump_dir):
+    """(computation, fusions, bytes read, bytes written) of the computation that launches the
+    most fusions (a rollout's step: the scan body): every fusion's operands and outputs,
+    what the step moves through memory between its kernels per iteration."""
+    hlo = glob.glob(os.path.join(dump_dir, "*cpu_after_optimizations.txt"))
+    text = open(max(hlo, key=os.path.getsize)).read()
+    best, cur, defs, fus = None, None, {}, []
+    for line in text.splitlines() + ["}"]:
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m:
+            cur, defs, fus = m.group(1), {}, []
+        elif line.startswith("}") and cur is not None:
+            if fus and (best is None or len(fus) > best[1]):
+                best = (cur, len(fus), sum(defs.get(a, 0) for _, args in fus for a in args),
+                        sum(o for o, _ in fus))
+            cur = None
+        elif cur is not None:
+            d = re.match(r"\s+(?:ROOT )?%([\w.\-]+) = (.*?) ([a-z][\w\-]*)\((.*?)\)", line)
+            if d:
+                name, shape, op, args = d.groups()
+                defs[name] = _nbytes(shape)
+                if op == "fusion":
+                    fus.append((defs[name], re.findall(r"%([\w.\-]+)", args)))
+    return best
+
+
 def dump(target):
     """Compile and run ``module:function`` once with an HLO/IR dump; returns the dump dir."""
     d = tempfile.mkdtemp(prefix="hlo_fusions_")
@@ -111,17 +152,25 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("target")
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--batch", type=int, default=0,
+                    help="scenarios in the target's batch: also print the step's memory traffic per scenario")
     a = ap.parse_args()
     sys.path.insert(0, os.getcwd())
     d = dump(a.target)
     try:
         rows = fusion_table(d)
+        moved = traffic(d)
     finally:
         shutil.rmtree(d, ignore_errors=True)
     print(f"{'fusion':32s} {'ops':>5s} {'vec':>5s} {'outl':>5s}  {'from (ops)':50s} top ops")
     for name, n, ops, vec, outl, src in rows[:a.top]:
         fr = ", ".join(f"{k}:{v}" for k, v in src.most_common(3))
         print(f"{name:32s} {n:5d} {vec:5d} {outl:5d}  {fr:50s} " + ", ".join(f"{k}:{v}" for k, v in ops.most_common(4)))
+    if moved:
+        comp, n, rd, wr = moved
+        per = f" ({rd / a.batch:.0f} and {wr / a.batch:.0f} bytes per scenario)" if a.batch else ""
+        print(f"the busiest computation ({comp}): {n} fusions read {rd / 1e6:.2f} MB and write "
+              f"{wr / 1e6:.2f} MB per call{per}")
     print(f"{len(rows)} fusions, {sum(r[1] for r in rows)} ops in all (tests/test_core_compiled.py caps the total)")
 
 

@@ -11,7 +11,9 @@ scenario with the gains of tuned.json, a dict or a TOML file), the rollout (``ro
 ``study`` (the studies' toolbox), and ``to_frame`` (any run or study as a pandas
 DataFrame; pandas is optional), and ``use_cpu_cores`` (``devices``: ``import ftibvs_jax``
 asks JAX for one CPU device per core, and ``simulate_batch`` splits its batch over them),
-``grad_check`` (AD against finite differences, per-scenario norms, what to try), and the
+``grad_check`` (AD against finite differences, per-scenario norms, what to try),
+``forward_jacobian`` (``autodiff``: forward mode one JVP per parameter, the cheaper gradient
+for up to 3 parameters), and the
 path helpers of ``paths`` (leader schedules from waypoints or curvature, obstacles placed
 beside the path).
 Matplotlib (``plotting``, ``animate``) is never imported here.

@@ -23,14 +23,21 @@ MAX_FUSION_OPS = 260
 # were not, and their RK4 step (~130 ops) was recomputed in each of ~40 state and metric
 # updates (half the throughput). A producer chain duplicated again shows here first.
 MAX_TOTAL_OPS = 6500
+# Bytes the step's kernels read and write per scenario and instant (float32). The step is
+# bound by this traffic, not by arithmetic: Case II (~6,400 B), Case I and the float64
+# program all run at the same ~21-25 GB/s on the 2-core machine, so float64 costs 2x and
+# the hand-fused step, which moves ~2,400 B, is ~2x faster (design §9, rule 4).
+MAX_STEP_BYTES = 7200
 
 _SCRIPT = """
 import json, shutil
 from benchmarks import hlo_fusions as H
 d = H.dump("benchmarks.targets:case2_f32_small")
 rows = H.fusion_table(d)
+moved = H.traffic(d)
 shutil.rmtree(d, ignore_errors=True)
 print("ROWS " + json.dumps([(n, k, v, o) for n, k, _, v, o, _ in rows]))
+print("MOVED " + json.dumps(moved))
 """
 
 
@@ -50,6 +57,11 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
     assert not outlined, f"fusions with outlined per-element functions (scalar code): {outlined}"
     scalar = [(n, k) for n, k, v, o in rows if v == 0 and k >= 60]
     assert not scalar, f"large fusions without vector instructions: {scalar}"
+    comp, n, rd, wr = json.loads([x for x in r.stdout.splitlines() if x.startswith("MOVED ")][0][6:])
+    per = (rd + wr) / 256                      # the target's batch
+    assert n > 100 and per > 1000              # the step body was found
+    assert per <= MAX_STEP_BYTES, (f"the step's kernels move {per:.0f} bytes per scenario (> {MAX_STEP_BYTES}): "
+                                   "a value re-read by many kernels, or a new stored intermediate")
 
 
 def _numbers():

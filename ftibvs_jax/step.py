@@ -70,9 +70,12 @@ def _materialize_floats(tree):
 def _all_finite(tree):
     # One elementwise test of the sum: it is non-finite iff some term is (inf - inf
     # is nan). Per-leaf isfinite + all() reductions cost ~5x the whole step on CPU.
+    # The sum is stored (rule 2): ~40 state and metric updates read the verdict, and each
+    # recomputed it from all ten pose values (rule 4: the Case II step read 5,709 bytes
+    # per scenario and instant in float32 with it unstored, 4,241 stored).
     total = sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree)
                 if jnp.issubdtype(x.dtype, jnp.inexact))
-    return jnp.isfinite(total)
+    return jnp.isfinite(materialize(total))
 
 
 def controller_rates(controller, obs, internal, sc: Scenario, cfg: SimConfig):

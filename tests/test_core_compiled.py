@@ -24,10 +24,11 @@ MAX_FUSION_OPS = 260
 # updates (half the throughput). A producer chain duplicated again shows here first.
 MAX_TOTAL_OPS = 6500
 # Bytes the step's kernels read and write per scenario and instant (float32). The step is
-# bound by this traffic, not by arithmetic: Case II (~6,400 B), Case I and the float64
-# program all run at the same ~21-25 GB/s on the 2-core machine, so float64 costs 2x and
-# the hand-fused step, which moves ~2,400 B, is ~2x faster (design §9, rule 4).
-MAX_STEP_BYTES = 7200
+# bound by this traffic, not by arithmetic: Case II (then ~6,400 B), Case I and the float64
+# program all ran at the same ~21-25 GB/s on the 2-core machine, so float64 costs 2x and
+# the hand-fused step, which moves ~2,400 B, is ~2x faster (design §9, rule 4). 4,942 B
+# since the finiteness verdict is stored (6,407 B before: the test fails on that code).
+MAX_STEP_BYTES = 5600
 
 _SCRIPT = """
 import json, shutil

@@ -114,7 +114,9 @@ def _nbytes(shape):
 def traffic(dump_dir):
     """(computation, fusions, bytes read, bytes written) of the computation that launches the
     most fusions (a rollout's step: the scan body): every fusion's operands and outputs,
-    what the step moves through memory between its kernels per iteration."""
+    what the step moves through memory between its kernels per iteration. Whole operands
+    are counted: an upper bound where a fusion slices one (a few per cent of the forward
+    step; not meaningful for a backward scan body, which slices its saved [T, B] stacks)."""
     hlo = glob.glob(os.path.join(dump_dir, "*cpu_after_optimizations.txt"))
     text = open(max(hlo, key=os.path.getsize)).read()
     best, cur, defs, fus = None, None, {}, []

@@ -210,6 +210,21 @@ class Check:
         return f"{what}: Assumption 1 holds"
 
 
+def _distinct(key):
+    """(first, inverse) of the distinct rows of ``key`` [B, M] (float64), or None where
+    every row is distinct. Rows are grouped by a random projection (one sort of B numbers:
+    ``np.unique(axis=0)`` cost half the check) and the grouping is kept only if every row
+    equals its group's first bit for bit (NaN, -0.0 and hash collisions fall back)."""
+    if key.shape[0] < 2:
+        return None
+    h = key @ np.random.default_rng(0).standard_normal(key.shape[1])
+    _, first, inv = np.unique(h, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    if first.size == key.shape[0] or not np.array_equal(key.view(np.int64), key[first][inv].view(np.int64)):
+        return None
+    return first, inv
+
+
 def check(leader0, t, v, omega, centers, radii, r_l, r_f, duration: float, clearance: float = CLEARANCE,
           separation=None, pairs: str = "path") -> Check:
     """Assumption 1 of B scenarios along the leader's exact path over [0, duration].
@@ -220,13 +235,22 @@ def check(leader0, t, v, omega, centers, radii, r_l, r_f, duration: float, clear
       leader passes between (its path crosses the segment joining their centres, the
       paper's wording), ``"all"`` every pair (random fields, ``assumption1``).
     Vectorised NumPy: B x N x S distances plus B x pairs x chords crossings (10,000
-    scenarios of Case II take well under a second).
+    scenarios of Case II take well under a second), computed once per distinct geometry:
+    a batch that varies only gains, feature height, noise or calibration shares one path
+    and one field.
     """
     C, R = np.asarray(centers, np.float64), np.asarray(radii, np.float64)
     l0 = np.asarray(leader0, np.float64)
     B, N = R.shape
     r_l = np.broadcast_to(np.asarray(r_l, np.float64), (B,))
     r_f = np.broadcast_to(np.asarray(r_f, np.float64), (B,))
+    t, v, omega = (np.asarray(a, np.float64) for a in (t, v, omega))
+    same = _distinct(np.concatenate([a.reshape(B, -1) for a in (l0, t, v, omega, C, R, r_l, r_f)], 1))
+    if same is not None:
+        first, inv = same
+        sub = check(l0[first], t[first], v[first], omega[first], C[first], R[first], r_l[first], r_f[first],
+                    duration, clearance, separation, pairs)
+        return Check(**{k: val[inv] for k, val in sub.__dict__.items()})
     need_c = np.full(B, float(clearance))
     need_g = 2.0 * r_f if separation is None else np.full(B, float(separation))
     why = np.full(B, "", dtype=object)
@@ -235,7 +259,6 @@ def check(leader0, t, v, omega, centers, radii, r_l, r_f, duration: float, clear
                centers=C, radii=R)
     if N == 0 or B == 0:
         return Check(**out)
-    t = np.asarray(t, np.float64)
     x, y, th, T = path_segments(l0, t, v, omega, duration)
     v, w = np.asarray(v, np.float64), np.asarray(omega, np.float64)
     d, tm = path_distance(C[..., 0], C[..., 1], x, y, th, v, w, T, np.minimum(t, float(duration)))

@@ -41,6 +41,34 @@ def test_exact_path_clearance_matches_a_dense_sampling():
     assert set(chk.reason[chk.clearance < 0]) == {a1.LEADER_CLEARANCE}
 
 
+def test_a_batch_sharing_its_geometry_is_checked_once_per_distinct_row():
+    """``check`` computes each distinct (path, field, radii) once and copies the verdict to
+    its duplicates: every field equals the single-scenario check of that row."""
+    rng = np.random.default_rng(3)
+    n = 5
+    l0 = rng.normal(size=(n, 3))
+    t = np.cumsum(np.concatenate([np.zeros((n, 1)), rng.uniform(1, 10, (n, 2))], 1), 1)
+    v, w = rng.uniform(-1, 2, (n, 3)), rng.uniform(-2, 2, (n, 3))
+    C, R = rng.uniform(-6, 6, (n, 4, 2)), rng.uniform(0.2, 1.5, (n, 4))
+    r_l, r_f = np.full(n, 0.3), rng.uniform(0.2, 1.2, n)
+    C[:2] += 100.0                                   # two fields far from the path: they pass
+    rows = (l0, t, v, w, C, R, r_l, r_f)
+    idx = rng.integers(0, n, 40)
+    big = a1.check(*(a[idx] for a in rows), 20.0)
+    one = [a1.check(*(a[i:i + 1] for a in rows), 20.0) for i in idx]
+    assert 0 < (~big.ok).sum() < len(idx)
+    for k in ("reason", "clearance", "obstacle", "time", "gap", "pair", "need_gap", "centers", "radii"):
+        want = np.concatenate([getattr(c, k) for c in one])
+        assert np.array_equal(getattr(big, k), want), k
+    key = np.concatenate([a[idx].reshape(len(idx), -1) for a in rows], 1)
+    first, inv = a1._distinct(key)
+    assert first.size == np.unique(idx).size and np.array_equal(key[first][inv], key)
+    two = np.stack([key[0], key[0]])
+    assert a1._distinct(two) is not None
+    two[0, 0], two[1, 0] = 0.0, -0.0                 # equal as numbers, not as bits: kept apart
+    assert a1._distinct(two) is None
+
+
 def test_separation_only_between_obstacles_the_leader_passes_between():
     l0, t, v, w = np.zeros((3, 3)), np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1))
     C = np.asarray([[[5, 1.5], [5, -1.5]]] * 3, float)

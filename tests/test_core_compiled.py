@@ -8,8 +8,8 @@ Case II chunk with an HLO/LLVM-IR dump (in a subprocess: XLA_FLAGS must be set b
 starts) and checks the three symptoms. Thresholds: the old program had a 337-op fusion and
 outlined functions; now the largest is below 200 ops.
 
-The second test holds the suite's faster-compiling XLA flags (tests/conftest.py) to the
-default compiler's numbers.
+The suite's faster-compiling XLA flags (tests/conftest.py) are held to the default
+compiler's numbers by tests/test_core_gradients.py (which compiles that gradient anyway).
 """
 import json
 import os
@@ -50,47 +50,3 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
     assert not outlined, f"fusions with outlined per-element functions (scalar code): {outlined}"
     scalar = [(n, k) for n, k, v, o in rows if v == 0 and k >= 60]
     assert not scalar, f"large fusions without vector instructions: {scalar}"
-
-
-def _numbers():
-    """Case II's recorded trajectory over its first 30 s (the first obstacle encounter) and a
-    Case I gradient w.r.t. (K1, K2) over 20 s."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    import ftibvs_jax as fj
-
-    sc, cfg, _ = fj.load("case2")
-    _, _, rec = fj.rollout(sc, cfg.replace(duration=30.0))      # the first obstacle encounter
-    traj = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in jax.tree_util.tree_leaves(rec)])
-    sc1, cfg1, _ = fj.load("case1")
-
-    def cost(k):
-        g = sc1.gains.replace(K1=sc1.gains.K1 * k[0], K2=sc1.gains.K2 * k[1])
-        return fj.rollout(sc1.replace(gains=g), cfg1.replace(duration=20.0))[1].get("ise_m")
-
-    return traj, np.asarray(jax.jit(jax.grad(cost))(jnp.ones(2)))
-
-
-def test_suite_compiler_flags_leave_the_numbers_unchanged():
-    """tests/conftest.py compiles the suite with XLA's backend optimisation off and the
-    older (faster-compiling) fusion emitters; the default compiler must give the same
-    numbers, or the suite would test another program. Measured: 1e-14 on Case II's 100 s
-    trajectory, 1e-15 on the gradient (the test checks 30 s and 20 s: the cost is the compile)."""
-    import numpy as np
-
-    from tests._env import subprocess_env
-    env = subprocess_env(default_compiler=True)
-    script = ("import jax, json; jax.config.update('jax_enable_x64', True)\n"
-              "from tests.test_core_compiled import _numbers\n"
-              "t, g = _numbers(); print('NUM ' + json.dumps([t.tolist(), g.tolist()]))\n")
-    r = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    t0, g0 = (np.array(x) for x in json.loads([x for x in r.stdout.splitlines() if x.startswith("NUM ")][0][4:]))
-    t1, g1 = _numbers()
-    assert t0.shape == t1.shape and np.array_equal(np.isfinite(t0), np.isfinite(t1))
-    ok = np.isfinite(t0)
-    assert np.max(np.abs(t0[ok] - t1[ok])) <= 1e-11 * np.max(np.abs(t0[ok]))
-    np.testing.assert_allclose(g1, g0, rtol=1e-11)

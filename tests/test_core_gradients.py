@@ -1,6 +1,12 @@
 """jax.grad of a tracking cost w.r.t. every gain against float64 central finite
-differences, and finite gradients through failures."""
+differences. (Finite gradients through a failure in a batch: tests/test_properties.py,
+on the batched value-and-grad program its examples compile anyway.) The suite's compiler
+flags against XLA's default compiler (a subprocess), on this module's Case I gradient."""
 import functools
+import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -79,31 +85,43 @@ def test_checkpointed_gradient_equals_plain():
     np.testing.assert_allclose(plain(x0), ckpt(x0), rtol=1e-10)
 
 
-def test_gradient_finite_through_failures_in_a_batch():
-    """A batch with a failing scenario: the batch-mean cost has a finite gradient and
-    the failing scenario does not change the others' gradients."""
-    sc, cfg, _ = fj.load("case2")
-    cfg = cfg.replace(duration=2.0, record_every=0)   # the leader turns 0.6 rad/s faster: fov at 1.29 s
-    bad = sc.replace(leader=sc.leader.replace(omega=sc.leader.omega + 0.6))
-    batch = fj.stack([sc, bad])
-
-    def cost(K1, batch):
-        b = batch.replace(gains=batch.gains.replace(K1=jnp.broadcast_to(K1, batch.gains.K1.shape)))
-        st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(b)
-        return run.get("ise_m") + run.get("ise_n"), st.status
-
-    jac = jax.jit(jax.jacrev(cost, has_aux=True))  # the status comes out of the same compiled program
-    J, status = jac(jnp.asarray(sc.gains.K1), batch)
-    J, status = np.asarray(J), np.asarray(status)
-    assert status[0] == 0 and status[1] != 0
-    assert np.all(np.isfinite(J)) and np.any(J[1] != 0)
-    # the same compiled function on a failure-free batch of the same shape
-    J_ok = np.asarray(jac(jnp.asarray(sc.gains.K1), fj.stack([sc, sc]))[0])
-    np.testing.assert_allclose(J[0], J_ok[0], rtol=1e-12)
-
-
 def test_smoothed_sig_gives_finite_gradient_at_eta_zero():
     from ftibvs_jax._math import sig
     assert float(jax.grad(lambda x: sig(x, 0.5))(0.0)) == 0.0          # exact law: subgradient 0
     assert float(jax.grad(lambda x: sig(x, 0.5, 1e-2))(0.0)) == pytest.approx(10.0)  # eps^-1/2
     assert float(jax.grad(lambda x: sig(x, 1.5))(0.0)) == 0.0
+
+
+def _numbers():
+    """Case II's recorded trajectory over its first 30 s (the first obstacle encounter) and
+    the Case I gradient of this module's cost w.r.t. every log gain over 5 s (the program of
+    test_grad_case1_every_gain_matches_finite_differences: no second compile here)."""
+    sc, cfg, _ = fj.load("case2")
+    _, _, rec = fj.rollout(sc, cfg.replace(duration=30.0))      # the first obstacle encounter
+    traj = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in jax.tree_util.tree_leaves(rec)])
+    sc1, _, grad = _grad("case1", 5.0, False)
+    return traj, np.asarray(grad(jnp.log(_flat(sc1.gains))))
+
+
+def test_suite_compiler_flags_leave_the_numbers_unchanged():
+    """tests/conftest.py compiles the suite with XLA's backend optimisation off and the
+    older (faster-compiling) fusion emitters; the default compiler must give the same
+    numbers, or the suite would test another program. Measured: 1e-14 on Case II's 100 s
+    trajectory, 1e-15 on the gradient (the test checks 30 s and 5 s: the cost is the compile;
+    it moved here from tests/test_core_compiled.py to share the module's Case I gradient)."""
+    from tests._env import subprocess_env
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = subprocess_env(default_compiler=True)
+    script = ("import jax, json; jax.config.update('jax_enable_x64', True)\n"
+              "from tests.test_core_gradients import _numbers\n"
+              "t, g = _numbers(); print('NUM ' + json.dumps([t.tolist(), g.tolist()]))\n")
+    r = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    t0, g0 = (np.array(x) for x in json.loads([x for x in r.stdout.splitlines() if x.startswith("NUM ")][0][4:]))
+    t1, g1 = _numbers()
+    assert t0.shape == t1.shape and np.array_equal(np.isfinite(t0), np.isfinite(t1))
+    assert np.count_nonzero(g1) >= 4                         # not a vacuous comparison
+    ok = np.isfinite(t0)
+    assert np.max(np.abs(t0[ok] - t1[ok])) <= 1e-11 * np.max(np.abs(t0[ok]))
+    np.testing.assert_allclose(g1, g0, rtol=1e-11)

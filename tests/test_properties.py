@@ -146,6 +146,25 @@ def test_random_valid_scenarios_finite_gradients(dtype, u):
         assert np.all(np.isfinite(np.asarray(leaf)))
 
 
+def test_gradient_finite_through_failures_in_a_batch():
+    """A batch with a failing scenario (the leader turns 0.6 rad/s faster: out of the FOV at
+    1.29 s): the batch cost has a finite gradient w.r.t. every gain and the failing scenario
+    does not change the others' gradients. (Was tests/test_core_gradients.py's jacrev of its
+    own B = 2 program, ~20 s of compile; here the float64 program of the examples above.)"""
+    bad = BASE.replace(leader=BASE.leader.replace(omega=BASE.leader.omega + 0.6))
+    batch, same = fj.stack([BASE, bad] + [BASE] * (B - 2)), fj.stack([BASE] * B)
+    (_, (st, _)), grads = jax.device_get(program("float64")(batch.gains, batch))
+    status = np.asarray(st.status)
+    assert status[1] != 0 and np.all(status[[0] + list(range(2, B))] == 0), status
+    for k in GAINS:
+        assert np.all(np.isfinite(np.asarray(getattr(grads, k)))), k
+    assert np.any(np.asarray(grads.K1)[1] != 0)            # the failing run has a gradient up to its event
+    # the same compiled program on a failure-free batch of the same shape
+    _, ok = jax.device_get(program("float64")(same.gains, same))
+    for k in GAINS:
+        np.testing.assert_allclose(np.asarray(getattr(grads, k))[0], np.asarray(getattr(ok, k))[0], rtol=1e-12)
+
+
 def test_the_perturbations_cover_failures_and_obstacles():
     """The generator is not vacuous: the variants are valid, the obstacle gains matter and
     some variants fail within the 3 s (so the status checks above are exercised)."""

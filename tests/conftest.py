@@ -8,8 +8,9 @@ import sys
 # backend (LLVM) optimisation off, and the older elemental fusion emitters instead of the
 # MLIR ones (measured on the Case II value-and-grad program: 6.2 s -> 4.0 s to compile;
 # the value program 1.3 s -> 0.55 s; the whole suite 316 s -> 176 s). Neither enables
-# fast-math; tests/test_core_compiled.py checks that the default compiler gives the same
-# trajectory and gradient (1e-14) and that its optimised program keeps its shape.
+# fast-math; tests/test_core_gradients.py checks that the default compiler gives the same
+# trajectory and gradient (1e-14), tests/test_core_compiled.py that its optimised program
+# keeps its shape.
 # FTIBVS_TEST_XLA_OPT=1 keeps the default compiler.
 if os.environ.get("FTIBVS_TEST_XLA_OPT") != "1":
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false").strip()
@@ -31,18 +32,37 @@ if ROOT not in sys.path:
 # order, one at a time as a worker runs dry; the longest going first keeps the two workers
 # busy to the end (measured: one worker idle for the last 36 s when xdist's own order, by
 # number of tests, left test_core_compiled for last). Seconds per file on this 2-core
-# machine (a pytest run with per-test timings); a file not listed counts as 5 s. A stale
-# table only costs balance, never a test.
+# machine, from a full `-n auto` run with FTIBVS_TEST_TIMES set (below); a file not listed
+# counts as 5 s. A stale table only costs balance, never a test.
 _SECONDS = {
-    "test_tuning.py": 37, "test_training.py": 30, "test_rare.py": 26, "test_windows.py": 12, "test_core_gradients.py": 33, "test_core_rollout.py": 27, "test_properties.py": 23,
-    "test_sweeps.py": 22, "test_units_and_vary.py": 5, "test_core_compiled.py": 22, "test_core_baselines.py": 21, "test_core_events.py": 15,
-    "test_falsify.py": 13, "test_design_obstacles.py": 14, "test_search.py": 8, "test_docs.py": 13, "test_surrogate.py": 12, "test_time.py": 10,
-    "test_numba_step.py": 10, "test_animate.py": 10, "test_reliability_studies.py": 9,
-    "test_core_equations.py": 8, "test_continuation.py": 8, "test_workflow.py": 7, "test_sweeps_controllers.py": 6, "test_assumption1_all.py": 14, "test_tables.py": 4,
-    "test_hostile_files.py": 12, "test_config_properties.py": 6, "test_hostile_configs.py": 5,
-    "test_named_metrics.py": 2, "test_config_groups.py": 1, "test_sizes.py": 1,
+    "test_tuning.py": 66, "test_core_gradients.py": 48, "test_properties.py": 42, "test_sweeps.py": 37,
+    "test_core_rollout.py": 36, "test_core_baselines.py": 31, "test_training.py": 29, "test_core_events.py": 27,
+    "test_surrogate.py": 17, "test_numba_step.py": 17, "test_falsify.py": 17, "test_docs.py": 16,
+    "test_animate.py": 15, "test_core_obstacles_vector.py": 15, "test_workflow.py": 14, "test_time.py": 13,
+    "test_devices.py": 13, "test_continuation.py": 11, "test_rare.py": 11, "test_core_equations.py": 10,
+    "test_core_compiled.py": 9, "test_sweeps_controllers.py": 9, "test_study.py": 9, "test_reliability_studies.py": 8,
+    "test_packaging.py": 7, "test_tables.py": 6, "test_figures.py": 5, "test_core_claims.py": 5, "test_windows.py": 4,
+    "test_hostile_files.py": 4, "test_core_blowup.py": 3, "test_reference_selfcheck.py": 3, "test_paths.py": 3,
+    "test_assumption1_all.py": 2, "test_design_obstacles.py": 1, "test_hostile_configs.py": 1, "test_design.py": 1,
+    "test_core_between_instants.py": 1, "test_units_and_vary.py": 1, "test_named_metrics.py": 1, "test_layers.py": 1,
+    "test_gradcheck.py": 1, "test_core_validation.py": 1, "test_reliability.py": 1, "test_search.py": 1,
+    "test_config_properties.py": 1, "test_sizes.py": 1, "test_help.py": 1, "test_config_groups.py": 1,
 }
 
 
 def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -_SECONDS.get(item.path.name, 5))   # stable: a file keeps its order
+
+
+# FTIBVS_TEST_TIMES=PATH: the controller appends one line per test phase (worker, end time,
+# test id, phase, seconds, outcome) to PATH, the numbers of the table above.
+_TIMES = os.environ.get("FTIBVS_TEST_TIMES")
+
+
+def pytest_runtest_logreport(report):
+    if _TIMES and "PYTEST_XDIST_WORKER" not in os.environ:
+        import time
+        node = getattr(report, "node", None)
+        with open(_TIMES, "a", encoding="utf-8") as f:
+            f.write(f"{node.gateway.id if node else '-'}\t{time.time():.2f}\t{report.nodeid}\t{report.when}"
+                    f"\t{report.duration:.3f}\t{report.outcome}\n")

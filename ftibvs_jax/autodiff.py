@@ -2,12 +2,13 @@
 
 ``jax.jacfwd`` pushes all D input directions through a function at once (a vmap over the
 basis). Through a batched rollout that adds a short axis of D beside the scenario axis, and
-XLA:CPU compiles the step's kernels for it far worse: a Case II batch (B = 256, float64)
-costs 22x its forward for D = 4 with ``jax.jacfwd`` and 5.4x with one JVP per direction in
-sequence (``benchmarks/bench_grad_memory.py``, variants ``jacfwd4`` and ``jvp4``). This
-module does the latter: a ``lax.map`` over the basis, each step one ``jax.jvp`` (the primal
-recomputed with it, about 1.3-1.5x a forward evaluation), so the cost is ~D forward
-evaluations and the memory that of one, whatever the horizon. Reverse mode with the
+XLA:CPU compiles the step's kernels for it far worse: a Case II batch (B = 256, float64,
+2,000 instants) costs 36.8x its forward for D = 4 with ``jax.jacfwd`` and 7.1x with one JVP
+per direction in sequence (``benchmarks/bench_grad_memory.py``, variants ``jacfwd4`` and
+``jvp4``; without obstacles the two are close, 5.8x and 5.2x). This module does the latter:
+a ``lax.map`` over the basis, each step one ``jax.jvp`` (the primal recomputed with it,
+1.3-1.7x a forward evaluation), so the cost is ~D forward evaluations and the memory that
+of one, whatever the horizon. Reverse mode with the
 checkpointed scan costs ~5 forward evaluations whatever D (design §8): forward mode is the
 cheaper gradient for up to about 3 parameters.
 """

@@ -3,7 +3,6 @@ passes between two) for every scenario: simulate and simulate_batch, ``ftibvs si
 ``ftibvs compare``, ``[vary]`` sweeps (drop / flag / refuse, counted in the summary) and
 tuning sets. The check is the exact closed-form path (ftibvs_jax.assumption1.check)."""
 import json
-import time
 
 import numpy as np
 import pytest
@@ -78,17 +77,20 @@ def test_separation_only_between_obstacles_the_leader_passes_between():
     assert "between obstacles 0 and 1, whose edges are 2 m apart, required >= 2.4 m" in chk.message(1)
 
 
-def test_check_of_10000_scenarios_is_vectorised():
+def test_check_of_10000_scenarios_is_vectorised(monkeypatch):
+    """One vectorised pass over the batch (no loop over scenarios): the exact path distance
+    is computed once, on all 10,000 rows (a wall-clock bound would test the machine)."""
     B = 10000
     rng = np.random.default_rng(0)
     tile = lambda x: np.tile(np.asarray(x), (B,) + (1,) * np.ndim(x))
     l = CASE2.leader
     args = (tile(CASE2.robots.leader0), tile(l.t), tile(l.v) * rng.uniform(0.5, 1.5, (B, 1)), tile(l.omega),
             tile(CASE2.obstacles.centers), tile(CASE2.obstacles.radii), np.full(B, 0.8), np.full(B, 0.8))
-    t0 = time.perf_counter()
+    calls, inner = [], a1.path_distance
+    monkeypatch.setattr(a1, "path_distance", lambda cx, *a: calls.append(cx.shape) or inner(cx, *a))
     chk = a1.check(*args, CFG2.duration)
-    wall = time.perf_counter() - t0
-    assert 0 < (~chk.ok).sum() < B and wall < 3.0, wall     # ~0.25 s on one loaded core
+    assert 0 < (~chk.ok).sum() < B
+    assert calls == [(B, 4)]
 
 
 def test_simulate_refuses_a_leader_path_through_a_pole():

@@ -111,12 +111,9 @@ def _nbytes(shape):
     return tot
 
 
-def traffic(dump_dir):
-    """(computation, fusions, bytes read, bytes written) of the computation that launches the
-    most fusions (a rollout's step: the scan body): every fusion's operands and outputs,
-    what the step moves through memory between its kernels per iteration. Whole operands
-    are counted: an upper bound where a fusion slices one (a few per cent of the forward
-    step; not meaningful for a backward scan body, which slices its saved [T, B] stacks)."""
+def _busiest(dump_dir):
+    """(name, {value: (bytes, opcode, stack frame)}, [(fusion, out bytes, operands)]) of the
+    computation of the optimised program that launches the most fusions."""
     hlo = glob.glob(os.path.join(dump_dir, "*cpu_after_optimizations.txt"))
     text = open(max(hlo, key=os.path.getsize)).read()
     best, cur, defs, fus = None, None, {}, []
@@ -125,18 +122,49 @@ def traffic(dump_dir):
         if m:
             cur, defs, fus = m.group(1), {}, []
         elif line.startswith("}") and cur is not None:
-            if fus and (best is None or len(fus) > best[1]):
-                best = (cur, len(fus), sum(defs.get(a, 0) for _, args in fus for a in args),
-                        sum(o for o, _ in fus))
+            if fus and (best is None or len(fus) > len(best[2])):
+                best = (cur, defs, fus)
             cur = None
         elif cur is not None:
             d = re.match(r"\s+(?:ROOT )?%([\w.\-]+) = (.*?) ([a-z][\w\-]*)\((.*?)\)", line)
             if d:
                 name, shape, op, args = d.groups()
-                defs[name] = _nbytes(shape)
+                fr = re.search(r"stack_frame_id=(\d+)", line)
+                defs[name] = (_nbytes(shape), op, int(fr.group(1)) if fr else None)
                 if op == "fusion":
-                    fus.append((defs[name], re.findall(r"%([\w.\-]+)", args)))
-    return best
+                    fus.append((name, defs[name][0], re.findall(r"%([\w.\-]+)", args)))
+    return best, text
+
+
+def traffic(dump_dir):
+    """(computation, fusions, bytes read, bytes written) of the computation that launches the
+    most fusions (a rollout's step: the scan body): every fusion's operands and outputs,
+    what the step moves through memory between its kernels per iteration. Whole operands
+    are counted: an upper bound where a fusion slices one (a few per cent of the forward
+    step; not meaningful for a backward scan body, which slices its saved [T, B] stacks)."""
+    best, _ = _busiest(dump_dir)
+    if best is None:
+        return None
+    name, defs, fus = best
+    size = lambda v: defs.get(v, (0,))[0]
+    return name, len(fus), sum(size(a) for _, _, args in fus for a in args), sum(o for _, o, _ in fus)
+
+
+def heavy_reads(dump_dir, top=15):
+    """[(value, readers, bytes, opcode, project function)] of the busiest computation, by
+    bytes read in all (readers x size): a value many kernels read is the first place to cut
+    traffic (store what they derive from it once, design §9 rule 4)."""
+    best, text = _busiest(dump_dir)
+    if best is None:
+        return []
+    _, defs, fus = best
+    where = _source_functions(text)
+    readers = collections.Counter(a for _, _, args in fus for a in args)
+    rows = []
+    for v, n in readers.items():
+        nb, op, fr = defs.get(v, (0, "?", None))
+        rows.append((v, n, nb, op, where.get(fr, "") if fr is not None else ""))
+    return sorted(rows, key=lambda r: -r[1] * r[2])[:top]
 
 
 def dump(target):
@@ -156,12 +184,15 @@ def main():
     ap.add_argument("--top", type=int, default=15)
     ap.add_argument("--batch", type=int, default=0,
                     help="scenarios in the target's batch: also print the step's memory traffic per scenario")
+    ap.add_argument("--reads", type=int, default=0, metavar="N",
+                    help="also print the N values of the step read most (readers x bytes)")
     a = ap.parse_args()
     sys.path.insert(0, os.getcwd())
     d = dump(a.target)
     try:
         rows = fusion_table(d)
         moved = traffic(d)
+        heavy = heavy_reads(d, a.reads) if a.reads else []
     finally:
         shutil.rmtree(d, ignore_errors=True)
     print(f"{'fusion':32s} {'ops':>5s} {'vec':>5s} {'outl':>5s}  {'from (ops)':50s} top ops")
@@ -173,6 +204,11 @@ def main():
         per = f" ({rd / a.batch:.0f} and {wr / a.batch:.0f} bytes per scenario)" if a.batch else ""
         print(f"the busiest computation ({comp}): {n} fusions read {rd / 1e6:.2f} MB and write "
               f"{wr / 1e6:.2f} MB per call{per}")
+    if heavy:
+        per = a.batch or 1
+        print(f"values read most ({'bytes per scenario' if a.batch else 'bytes'}: readers x size = total)")
+        for v, n, nb, op, src in heavy:
+            print(f"  {v:36s} {n:4d} x {nb / per:8.0f} = {n * nb / per:9.0f}  {op:18s} {src}")
     print(f"{len(rows)} fusions, {sum(r[1] for r in rows)} ops in all (tests/test_core_compiled.py caps the total)")
 
 

@@ -29,11 +29,11 @@ import subprocess
 import sys
 import time
 
-VARIANTS = ("fwd", "ckpt", "plain", "jacfwd4", "jvpD (D = 1..13)")
+VARIANTS = ("fwd", "ckpt", "plain", "jacfwd4")     # and jvpD, D = 1..13
 
 
 def _known(v: str) -> bool:
-    return v in VARIANTS[:4] or (v.startswith("jvp") and v[3:].isdigit() and 1 <= int(v[3:]) <= 13)
+    return v in VARIANTS or (v.startswith("jvp") and v[3:].isdigit() and 1 <= int(v[3:]) <= 13)
 
 
 def child(variant: str, steps: int, batch: int, repeat: int, scenario: str = "case1") -> dict:
@@ -41,24 +41,12 @@ def child(variant: str, steps: int, batch: int, repeat: int, scenario: str = "ca
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import ftibvs_jax as fj
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from benchmarks.targets import grad_problem
 
-    sc, cfg, _ = fj.load(scenario)
-    cfg = cfg.replace(duration=steps * cfg.control_period, record_every=0,
-                      checkpoint=(variant == "ckpt"))
-    assert cfg.n_control == steps
     B = batch
-    sc_b = fj.stack([sc] * B)
-    # spread the initial follower poses a little so the batch is not one scenario
-    import numpy as np
-    rng = np.random.default_rng(0)
-    f0 = np.asarray(sc_b.robots.follower0).copy()
-    f0[:, 1] += rng.uniform(-0.3, 0.3, B)
-    sc_b = sc_b.replace(robots=sc_b.robots.replace(follower0=f0))
-
-    def loss(gains, sc_b):
-        g = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), gains)
-        st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(sc_b.replace(gains=g))
-        return jnp.mean(run.get("ise_m") / 100.0 + run.get("ise_n"))
+    loss, gains, sc_b, cfg = grad_problem(scenario, B, steps, "float64", checkpoint=(variant == "ckpt"))
+    assert cfg.n_control == steps
 
     if variant == "fwd":
         fn = jax.jit(loss)
@@ -78,7 +66,6 @@ def child(variant: str, steps: int, batch: int, repeat: int, scenario: str = "ca
         fn = jax.jit(fn)
     else:
         fn = jax.jit(jax.value_and_grad(loss))
-    gains = jax.tree_util.tree_map(jnp.asarray, sc.gains)
     t0 = time.perf_counter()
     compiled = fn.lower(gains, sc_b).compile()
     t_compile = time.perf_counter() - t0
@@ -134,7 +121,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20000, help="control instants K (dt = 1e-2 s)")
     ap.add_argument("--batch", type=int, default=256, help="scenarios B")
     ap.add_argument("--repeat", type=int, default=2, help="timed runs after the first (best kept)")
-    ap.add_argument("--variants", default="fwd,ckpt,plain,jacfwd4", help=f"comma list of {VARIANTS}")
+    ap.add_argument("--variants", default="fwd,ckpt,plain,jacfwd4", help=f"comma list of {VARIANTS} or jvpD (D = 1..13)")
     ap.add_argument("--scenario", default="case1", help="case1, or case2 (obstacles active part of the time)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -145,7 +132,7 @@ def main(argv=None):
     rows = []
     for v in a.variants.split(","):
         if not _known(v):
-            raise ValueError(f"unknown variant {v!r}; allowed: {VARIANTS}")
+            raise ValueError(f"unknown variant {v!r}; allowed: {VARIANTS} or jvpD (D = 1..13)")
         r = run_variant(v, a.steps, a.batch, a.repeat, a.scenario)
         rows.append(r)
         print(json.dumps(r), file=sys.stderr, flush=True)

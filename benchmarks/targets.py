@@ -71,16 +71,16 @@ def case2_n32_f32():
     return jax.jit(lambda b: jax.vmap(lambda s: fj.rollout(s, cfg)[0].status)(b)), (b,)
 
 
-
-def grad_chunk(name="case2", B=256, K=100, dtype="float64", checkpoint=True, grad=True):
-    """(jitted value_and_grad, (gains, batch)) of bench_grad_memory's loss over K instants
-    (one checkpoint block at K = 100): the reverse pass's kernels; ``grad=False``: the loss."""
+def grad_problem(name="case2", B=256, K=100, dtype="float64", checkpoint=True):
+    """(loss(gains, batch), gains, batch, cfg): the tracking cost of B copies of a shipped
+    scenario over K instants, their initial follower poses spread a little so the batch is
+    not one scenario (benchmarks/bench_grad_memory.py and the targets below)."""
     import jax.numpy as jnp
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     sc, cfg, _ = fj.load(name)
     cfg = cfg.replace(duration=K * cfg.control_period, record_every=0, dtype=dtype, checkpoint=checkpoint)
-    b = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x, dtype), (B,) + np.shape(x)).copy(), sc)
+    b = fj.stack([sc] * B)
     f0 = np.asarray(b.robots.follower0).copy()
     f0[:, 1] += np.random.default_rng(0).uniform(-0.3, 0.3, B)
     b = b.replace(robots=b.robots.replace(follower0=f0))
@@ -89,7 +89,13 @@ def grad_chunk(name="case2", B=256, K=100, dtype="float64", checkpoint=True, gra
         g = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), gains)
         st, run, _ = jax.vmap(lambda s: fj.rollout(s, cfg))(b.replace(gains=g))
         return jnp.mean(run.get("ise_m") / 100.0 + run.get("ise_n"))
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sc.gains)
+    return loss, jax.tree_util.tree_map(jnp.asarray, sc.gains), b, cfg
+
+
+def grad_chunk(name="case2", B=256, K=100, dtype="float64", checkpoint=True, grad=True):
+    """(jitted value_and_grad, (gains, batch)) of ``grad_problem``'s loss over K instants
+    (one checkpoint block at K = 100): the reverse pass's kernels; ``grad=False``: the loss."""
+    loss, gains, b, _ = grad_problem(name, B, K, dtype, checkpoint)
     return jax.jit(jax.value_and_grad(loss) if grad else loss), (gains, b)
 
 

@@ -168,7 +168,7 @@ def value_and_grad(obj: Objective, mode: str = "reverse"):
 
     mode "reverse": reverse mode (cost independent of D, ~5 forward evaluations with the
     checkpointed scan, ``SimConfig.checkpoint``, memory bounded by it); "forward": forward
-    mode (``fj.forward_jacobian``: one JVP per parameter, ~1.3-1.5 forward evaluations
+    mode (``fj.forward_jacobian``: one JVP per parameter, ~1.3-1.7 forward evaluations
     each, memory independent of the horizon; the cheaper one for D <= 3 on CPU, see
     benchmarks/bench_grad_memory.py); "auto": forward up to ``fj.autodiff.FORWARD_MAX_PARAMS``
     parameters, reverse above (decided when traced, from theta's size).

@@ -175,7 +175,7 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
 def _side_vector(li: Lidar, cand, d1, d2):
     """``activate``'s side selection over [N] vectors (a field of more than UNROLL_MAX):
     the least d_j among the candidates (argmin keeps the lowest index on ties, as the
-    unrolled chain's strict "<" does), its readings picked by a one-hot sum."""
+    unrolled chain's strict "<" does), its readings indexed at it."""
     # two plain min-reductions, not argmin: XLA:CPU emits a variadic (value, index)
     # reduction as scalar code, ~a quarter of a 32-obstacle step (benchmarks/targets.py)
     dm = jnp.where(cand, li.d, jnp.inf)
@@ -183,8 +183,10 @@ def _side_vector(li: Lidar, cand, d1, d2):
     hit = dmin < jnp.inf
     iota = jnp.arange(li.d.shape[-1], dtype=jnp.int32)
     j = jnp.min(jnp.where(dm == dmin, iota, li.d.shape[-1]))
-    one = (iota == j) & hit
-    best = {k: materialize(jnp.sum(jnp.where(one, getattr(li, k), 0.0))) for k in _KEYS}
+    # the readings at j, indexed (a gather computes obstacle j's readings alone), not a
+    # one-hot sum over N (five more reductions, each recomputing every obstacle's readings)
+    jc = jnp.minimum(j, li.d.shape[-1] - 1)
+    best = {k: materialize(jnp.where(hit, getattr(li, k)[jc], 0.0)) for k in _KEYS}
     best["d"] = jnp.where(hit, best["d"], jnp.inf)
     f = smooth_step(best["lam"], -d1, d1) - smooth_step(best["lam"], 1.0, d2)
     return jnp.where(jnp.any(cand), f, 0.0), best, jnp.where(hit, j, -1).astype(jnp.int32)

@@ -70,3 +70,15 @@ def test_selection_vector_equals_unrolled(monkeypatch, tau, st):
     assert (a_v.idx1 >= 0).any() and (a_v.idx2 >= 0).any() and (a_v.f1 > 0).any()
     for x, y in zip(jax.tree_util.tree_leaves(g_v), jax.tree_util.tree_leaves(g_u)):
         np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-12)
+
+
+def test_hard_vector_selection_reduces_over_the_obstacles_three_times_a_side():
+    """The guard of issue 22's obstacle cost: each side's hard selection is a min of d, a min
+    of the index at it and an any (3 reductions over N); its readings are indexed at the
+    selected obstacle, not summed one-hot over N (five reductions more a side, each
+    recomputing every obstacle's readings: 1.5x slower at N = 32)."""
+    sc, _ = to_jax(R.load("case2"))
+    li = jax.tree_util.tree_map(lambda x: x[0], _readings(1, 32))
+    jaxpr = jax.make_jaxpr(lambda li_: O.activate(li_, sc.robots.r_f, sc.boundary, 0.7))(li)
+    reductions = [e.primitive.name for e in jaxpr.jaxpr.eqns if e.primitive.name.startswith(("reduce_", "argm"))]
+    assert sorted(reductions) == ["reduce_min"] * 4 + ["reduce_or"] * 2, reductions

@@ -17,16 +17,33 @@ import jax.numpy as jnp
 _G_XMIN = 1.0 / 600.0
 
 
+def where(c, x, y):
+    """``jnp.where(c, x, y)`` traced inline. ``jnp.where`` runs its body in a nested ``jit``:
+    the step calls it ~300 times, and under a gradient each call is a sub-program that is
+    differentiated, transposed and lowered on its own (the Case II value-and-grad program:
+    trace + lower + compile ~27 % longer; design §9). The same promotion (``x`` and ``y`` to
+    their result type, weak types respected) and broadcasting, then ``lax.select``."""
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    if x.dtype != y.dtype:
+        dt = jnp.result_type(x, y)
+        x, y = x.astype(dt), y.astype(dt)
+    c = jnp.asarray(c)
+    if c.dtype != jnp.bool_:
+        c = c != 0
+    c, x, y = jnp.broadcast_arrays(c, x, y)
+    return jax.lax.select(c, x, y)
+
+
 def safe_div(a, b):
     """a / b, with 0 (and a zero gradient) where b == 0."""
     zero = b == 0
-    return jnp.where(zero, 0.0, a / jnp.where(zero, 1.0, b))
+    return where(zero, 0.0, a / where(zero, 1.0, b))
 
 
 def safe_log(x):
     """log(x) for x > 0, 0 elsewhere (callers flag x <= 0 as an event)."""
     ok = x > 0
-    return jnp.where(ok, jnp.log(jnp.where(ok, x, 1.0)), 0.0)
+    return where(ok, jnp.log(where(ok, x, 1.0)), 0.0)
 
 
 def sig(x, a, eps=0.0):
@@ -45,17 +62,17 @@ def sig(x, a, eps=0.0):
             return x * jnp.sqrt(jnp.sqrt(r))          # x r^(1/4)
         return x * r ** ((a - 1.0) / 2.0)
     nz = x != 0
-    xs = jnp.where(nz, x, 1.0)
+    xs = where(nz, x, 1.0)
     ax = jnp.abs(xs)
     # The law's exponents 1/2 and 3/2 via sqrt (correctly rounded, cheaper than pow).
     p = jnp.sqrt(ax) if a == 0.5 else ax * jnp.sqrt(ax) if a == 1.5 else ax ** a
-    return jnp.where(nz, jnp.sign(xs) * p, 0.0)
+    return where(nz, jnp.sign(xs) * p, 0.0)
 
 
 def g(x):
     """Eq. (28): g(x) = exp(-1/x) for x > 0, else 0."""
     pos = x > _G_XMIN
-    return jnp.where(pos, jnp.exp(-1.0 / jnp.where(pos, x, 1.0)), 0.0)
+    return where(pos, jnp.exp(-1.0 / where(pos, x, 1.0)), 0.0)
 
 
 def smooth_step(x, a, b):
@@ -109,4 +126,4 @@ def materialize(x):
     This ends ``x`` with an exact division by a runtime 1 (x == x is false only for NaN,
     and NaN / 2 is NaN), which XLA cannot fold away and will not duplicate.
     """
-    return x / jnp.where(x == x, 1.0, 2.0).astype(x.dtype)
+    return x / where(x == x, 1.0, 2.0).astype(x.dtype)

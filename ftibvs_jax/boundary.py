@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._math import where
 from .obstacles import Activation
 from .params import Boundary, Gains
 
@@ -44,5 +45,5 @@ def project_rate(beta, mu_, bd: Boundary):
         b, m, lo, up = beta[i], mu_[i], lower[i], upper[i]
         p = (b - up) * (b + lo) / (eps * eps + eps * (up + lo))
         keep = (p <= 0) | (b * m <= 0)
-        out.append(jnp.where(keep, m, (1.0 - p) * m))
+        out.append(where(keep, m, (1.0 - p) * m))
     return tuple(out)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._math import materialize, safe_div, safe_log, sig
+from ._math import materialize, safe_div, safe_log, sig, where
 from ._types import Array, pytree_dataclass, static_field
 from .boundary import bounds31, mu, project_rate
 from .camera import pq
@@ -97,7 +97,7 @@ def error_transform(e, bL, bH, clamp: float = 0.0):
     aL, aH = e - bL, bH - e
     if clamp > 0.0:
         c = jnp.maximum(clamp * (bH - bL), 1e-6)
-        lin = lambda a: jnp.where(a >= c, safe_log(jnp.maximum(a, c)), jnp.log(c) + (a - c) / c)
+        lin = lambda a: where(a >= c, safe_log(jnp.maximum(a, c)), jnp.log(c) + (a - c) / c)
         iL, iH = 1.0 / jnp.maximum(aL, c), 1.0 / jnp.maximum(aH, c)
         return lin(aL) - lin(aH), iL + iH, -iL, -iH
     iL, iH = safe_div(1.0, aL), safe_div(1.0, aH)

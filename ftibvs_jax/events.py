@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._math import materialize, rotate
+from ._math import materialize, rotate, where
 from ._types import Array, pytree_dataclass
 from .camera import body_frame, project
 from .config import SimConfig
@@ -115,7 +115,7 @@ def _margins(tr: Truth, beta, sc: Scenario):
     ml = tr.d_lf - rb.r_l - rb.r_f
     if tr.lidar is not None:
         li = tr.lidar
-        inside = lambda lam, d: jnp.where((lam > 0) & (lam < 1), d, jnp.inf)
+        inside = lambda lam, d: where((lam > 0) & (lam < 1), d, jnp.inf)
         if vectorised(li.d.shape[-1]):
             mo, mocc = jnp.min(li.r_jf - rb.r_f), jnp.min(inside(li.lam, li.d))
         else:
@@ -133,7 +133,7 @@ def _collision(L: Pose, F: Pose, sc: Scenario):
     distances: no sqrt), else 0; design §6's order."""
     rb = sc.robots
     dx, dy = L.x - F.x, L.y - F.y
-    code = jnp.where(dx * dx + dy * dy < (rb.r_l + rb.r_f) ** 2, COLLISION_LEADER, 0)
+    code = where(dx * dx + dy * dy < (rb.r_l + rb.r_f) ** 2, COLLISION_LEADER, 0)
     N = sc.n_obstacles
     if N == 0:
         return code.astype(jnp.int32)
@@ -145,7 +145,7 @@ def _collision(L: Pose, F: Pose, sc: Scenario):
         hit = inside(c[0, 0], c[0, 1], r[0])
         for j in range(1, N):
             hit = hit | inside(c[j, 0], c[j, 1], r[j])
-    return jnp.where(code != 0, code, jnp.where(hit, COLLISION_OBSTACLE, 0)).astype(jnp.int32)
+    return where(code != 0, code, where(hit, COLLISION_OBSTACLE, 0)).astype(jnp.int32)
 
 
 def _event(tr: Truth, margins):
@@ -154,5 +154,5 @@ def _event(tr: Truth, margins):
     conds = [tr.x_pf <= 0, mf < 0, ~(mb > 0), ml < 0, mo < 0, mocc <= 0]
     code = jnp.asarray(0, jnp.int32)
     for c, val in reversed(list(zip(conds, range(1, 7)))):
-        code = jnp.where(c, val, code)
+        code = where(c, val, code)
     return code

@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._math import materialize, safe_div, smooth_step
+from ._math import materialize, safe_div, smooth_step, where
 from ._types import Array, pytree_dataclass
 from .params import Boundary, Obstacles
 
@@ -160,12 +160,12 @@ def activate(li: Lidar, r_f, bd: Boundary, kappa_p, selection: str = "window",
         for j in range(N):
             better = cand[j] & (li.d[j] < best["d"])
             for k in keys:
-                best[k] = jnp.where(better, getattr(li, k)[j], best[k])
-            idx = jnp.where(better, j, idx)
+                best[k] = where(better, getattr(li, k)[j], best[k])
+            idx = where(better, j, idx)
             any_ = any_ | cand[j]
         best = {k: materialize(v) for k, v in best.items()}     # read by f, rho and T
         f = smooth_step(best["lam"], -d1, d1) - smooth_step(best["lam"], 1.0, d2)
-        return jnp.where(any_, f, 0.0), best, idx
+        return where(any_, f, 0.0), best, idx
 
     f1, b1, idx1 = side(li.left > 0.5, bd.delta11, bd.delta12)
     f2, b2, idx2 = side(li.left <= 0.5, bd.delta21, bd.delta22)
@@ -178,18 +178,18 @@ def _side_vector(li: Lidar, cand, d1, d2):
     unrolled chain's strict "<" does), its readings indexed at it."""
     # two plain min-reductions, not argmin: XLA:CPU emits a variadic (value, index)
     # reduction as scalar code, ~a quarter of a 32-obstacle step (benchmarks/targets.py)
-    dm = jnp.where(cand, li.d, jnp.inf)
+    dm = where(cand, li.d, jnp.inf)
     dmin = jnp.min(dm)
     hit = dmin < jnp.inf
     iota = jnp.arange(li.d.shape[-1], dtype=jnp.int32)
-    j = jnp.min(jnp.where(dm == dmin, iota, li.d.shape[-1]))
+    j = jnp.min(where(dm == dmin, iota, li.d.shape[-1]))
     # the readings at j, indexed (a gather computes obstacle j's readings alone), not a
     # one-hot sum over N (five more reductions, each recomputing every obstacle's readings)
     jc = jnp.minimum(j, li.d.shape[-1] - 1)
-    best = {k: materialize(jnp.where(hit, getattr(li, k)[jc], 0.0)) for k in _KEYS}
-    best["d"] = jnp.where(hit, best["d"], jnp.inf)
+    best = {k: materialize(where(hit, getattr(li, k)[jc], 0.0)) for k in _KEYS}
+    best["d"] = where(hit, best["d"], jnp.inf)
     f = smooth_step(best["lam"], -d1, d1) - smooth_step(best["lam"], 1.0, d2)
-    return jnp.where(jnp.any(cand), f, 0.0), best, jnp.where(hit, j, -1).astype(jnp.int32)
+    return where(jnp.any(cand), f, 0.0), best, where(hit, j, -1).astype(jnp.int32)
 
 
 def _terms(f1, b1, idx1, f2, b2, idx2, r_f, bd, kappa_p, floor=0.0):
@@ -275,10 +275,10 @@ def soft_select(li: Lidar, left: bool, d1, d2, tau: float, order=None):
     idx = jnp.asarray(0, jnp.int32)
     for j in range(1, N):
         better = lg_P[j] > top
-        top = jnp.where(better, lg_P[j], top)
-        idx = jnp.where(better, j, idx)
+        top = where(better, lg_P[j], top)
+        idx = where(better, j, idx)
     P = [materialize(jnp.exp(lp)) for lp in lg_P]
-    idx = jnp.where(sum(P) > 0.5, idx, -1)
+    idx = where(sum(P) > 0.5, idx, -1)
     # softmax of log P, shifted by its maximum (stop_gradient: the shift cancels): sum >= 1
     e = [jnp.exp(lp - jax.lax.stop_gradient(top)) for lp in lg_P]
     inv_s = materialize(1.0 / sum(e))
@@ -301,10 +301,10 @@ def _soft_select_vector(li: Lidar, left: bool, d1, d2, tau: float):
     D = (li.d[:, None] - li.d[None, :]) / tau           # D[j, k]: order[j, k] = sigmoid(D[j, k])
     T = jnp.log(jnp.maximum(jax.nn.sigmoid(-D) + jax.nn.sigmoid(D) * co_inc[None, :], tiny))
     N = lam.shape[-1]
-    lg_P = lg_inc + jnp.sum(jnp.where(jnp.eye(N, dtype=bool), 0.0, T), axis=-1)
+    lg_P = lg_inc + jnp.sum(where(jnp.eye(N, dtype=bool), 0.0, T), axis=-1)
     top = jnp.max(lg_P)
     P = jnp.exp(lg_P)
-    idx = jnp.where(jnp.sum(P) > 0.5, jnp.argmax(lg_P), -1).astype(jnp.int32)
+    idx = where(jnp.sum(P) > 0.5, jnp.argmax(lg_P), -1).astype(jnp.int32)
     e = jnp.exp(lg_P - jax.lax.stop_gradient(top))
     w = e / jnp.sum(e)
     best = {k: materialize(jnp.sum(w * getattr(li, k))) for k in _KEYS}
@@ -317,7 +317,7 @@ def _term(f, kappa_p, rho, d, r, floor=0.0):
     if floor > 0.0:
         d, r = jnp.maximum(d, floor), jnp.maximum(r, floor)
     on = f != 0
-    return jnp.where(on, f * jnp.exp(jnp.where(on, kappa_p * rho, 0.0)) * safe_div(1.0, d * r), 0.0)
+    return where(on, f * jnp.exp(where(on, kappa_p * rho, 0.0)) * safe_div(1.0, d * r), 0.0)
 
 
 def no_obstacle(dtype) -> Activation:

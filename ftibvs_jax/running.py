@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._math import where
 from ._types import Array, pytree_dataclass
 from .config import SimConfig
 from .events import BOUNDARY, COLLISION_LEADER, COLLISION_OBSTACLE, FOV, OCCLUSION, OK, TRAIN_PEN_FLOOR
@@ -107,11 +108,11 @@ def _event_fraction(run, margins, ev, fail, k):
     frac = jnp.ones((), margins[0].dtype)
     prev = {}
     for name, m_, s_, code in zip(MIN_KEYS, margins, MARGIN_SCALES, _MARGIN_EVENT):
-        x = jnp.where(jnp.isfinite(m_), m_, PENALTY_CAP * s_) / s_
+        x = where(jnp.isfinite(m_), m_, PENALTY_CAP * s_) / s_
         mp = run[f"prev_{name}"]
         crossed = fail & (ev == code) & (x <= 0) & (mp > 0) & (k > 0)
-        f = mp / jnp.where(crossed, mp - x, 1.0)
-        frac = jnp.where(crossed, jnp.clip(f, 1e-3, 1.0), frac)
+        f = mp / where(crossed, mp - x, 1.0)
+        frac = where(crossed, jnp.clip(f, 1e-3, 1.0), frac)
         prev[f"prev_{name}"] = x
     return frac, prev
 
@@ -128,40 +129,40 @@ def accumulate(run: dict, st, margins, e_m, e_n, va, wa, go, ev, fail, t_k, sc: 
     T = cfg.control_period
     bd = sc.boundary
     mb, mf, ml, mo, mocc = margins
-    am, an = jnp.where(go, jnp.abs(e_m), 0.0), jnp.where(go, jnp.abs(e_n), 0.0)
+    am, an = where(go, jnp.abs(e_m), 0.0), where(go, jnp.abs(e_n), 0.0)
     dv, dw = (va - st.v_prev) / T, (wa - st.w_prev) / T
-    gz = lambda x: jnp.where(go, x, 0.0)
+    gz = lambda x: where(go, x, 0.0)
     incr = {"ise_m": am * am, "ise_n": an * an, "iae_m": am, "iae_n": an, "itae_m": t_k * am,
             "itae_n": t_k * an, "effort": gz(va * va + wa * wa), "rate": gz(dv * dv + dw * dw)}
     for key, m_, s_ in zip(PENALTY_NAMES, (mb, mf, ml, mo), PENALTY_SCALES):
-        m_ = jnp.minimum(jnp.where(go, m_, PENALTY_CAP * s_), PENALTY_CAP * s_)
+        m_ = jnp.minimum(where(go, m_, PENALTY_CAP * s_), PENALTY_CAP * s_)
         if cfg.training:
             m_ = jnp.maximum(m_, -TRAIN_PEN_FLOOR * s_)
         incr[key] = gz(jnp.exp(-m_ / s_))
     if cfg.training:
         pre = (st.status == OK) & (ev == 0)
-        incr = {k: jnp.where(pre, v, jax.lax.stop_gradient(v)) for k, v in incr.items()}
+        incr = {k: where(pre, v, jax.lax.stop_gradient(v)) for k, v in incr.items()}
     new_run = {k: run[k] + T * v for k, v in incr.items()}
     for key, m_ in zip(MIN_KEYS, margins):
-        new_run[f"min_{key}"] = jnp.where(go, jnp.minimum(run[f"min_{key}"], m_), run[f"min_{key}"])
+        new_run[f"min_{key}"] = where(go, jnp.minimum(run[f"min_{key}"], m_), run[f"min_{key}"])
     new_run["peak_v"] = jnp.maximum(run["peak_v"], gz(jnp.abs(va)))
     new_run["peak_w"] = jnp.maximum(run["peak_w"], gz(jnp.abs(wa)))
-    new_run["settle_m"] = jnp.where(go & (am > bd.beta_inf_m), t_k + T, run["settle_m"])
-    new_run["settle_n"] = jnp.where(go & (an > bd.beta_inf_n), t_k + T, run["settle_n"])
-    new_run["final_m"] = jnp.where(go, e_m, run["final_m"])
-    new_run["final_n"] = jnp.where(go, e_n, run["final_n"])
+    new_run["settle_m"] = where(go & (am > bd.beta_inf_m), t_k + T, run["settle_m"])
+    new_run["settle_n"] = where(go & (an > bd.beta_inf_n), t_k + T, run["settle_n"])
+    new_run["final_m"] = where(go, e_m, run["final_m"])
+    new_run["final_n"] = where(go, e_n, run["final_n"])
     new_run["n_ok"] = run["n_ok"] + go.astype(jnp.int32)
     if cfg.event_time:
         # the zero crossing of the event's margin between t_{k-1} (> 0) and t_k (<= 0):
         # t_{k-1} + frac T_c, a differentiable event time (design §8)
         frac, prev = _event_fraction(run, margins, ev, fail, st.k)
-        new_run["event_frac"] = jnp.where(fail, frac, run["event_frac"])
-        new_run.update({k_: jnp.where(go, v_, run[k_]) for k_, v_ in prev.items()})
+        new_run["event_frac"] = where(fail, frac, run["event_frac"])
+        new_run.update({k_: where(go, v_, run[k_]) for k_, v_ in prev.items()})
     if cfg.margin_windows:
         # the time-local margins: instant k's margins enter window floor(k W / K)
         W = cfg.margin_windows
         w = jnp.minimum(st.k * W // cfg.n_control, W - 1)
         hit = go & (jnp.arange(W) == w)
         win = run["windows"]
-        new_run["windows"] = jnp.where(hit[:, None], jnp.minimum(win, jnp.stack(margins)[None, :]), win)
+        new_run["windows"] = where(hit[:, None], jnp.minimum(win, jnp.stack(margins)[None, :]), win)
     return new_run

@@ -18,6 +18,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ._math import where
 from .camera import body_frame, project
 from .config import SimConfig
 from .controller import FTIBVSC
@@ -74,7 +75,7 @@ def final_instant(st: SimState, sc: Scenario, cfg: SimConfig) -> dict:
     nan = jnp.full_like(L.x, jnp.nan)
     c = st.ctrl
     betas = c.betas if hasattr(c, "betas") else (nan,) * 4
-    return {"t": jnp.where(st.status == OK, T, st.event_time),
+    return {"t": where(st.status == OK, T, st.event_time),
             "leader": jnp.stack([L.x, L.y, L.th], axis=-1), "follower": jnp.stack([F.x, F.y, F.th], axis=-1),
             "pixel": jnp.stack([m, n], axis=-1), "error": jnp.stack([m - bd.m_d, n - bd.n_d], axis=-1),
             "beta": jnp.stack(betas, axis=-1), "h_hat": getattr(c, "h_hat", nan),

@@ -37,7 +37,9 @@ kernels. Three things broke that, and the step is written so they cannot happen:
    half the Case II throughput; the guard is the step's total op count).
 3. A [B, k] array with a short minor axis (u_prev as [2] did this) cannot be vectorised
    along B: carry such values as k separate [B] scalars.
-Also: ``jnp.searchsorted`` defaults to a binary search that is a while loop per call; the
+Also: the step calls ``_math.where``, not ``jnp.where`` (whose nested jit made every call a
+sub-program of its own, differentiated and lowered apart under a gradient; design §9), and
+``jnp.searchsorted`` defaults to a binary search that is a while loop per call; the
 leader schedule uses ``method="compare_all"`` (a vectorised count).
 """
 from __future__ import annotations
@@ -45,7 +47,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._math import materialize
+from ._math import materialize, where
 from .config import SimConfig
 from .events import (CONTROL_RANGE, CONTROL_RANGE_CODE, NONFINITE, OK, TRAIN_COMMAND_MAX, SimState, _collision,
                      _event, _margins, _sense)
@@ -59,7 +61,7 @@ def _beta_of(internal):
 
 
 def _where(c, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+    return jax.tree_util.tree_map(lambda x, y: where(c, x, y), a, b)
 
 
 def _materialize_floats(tree):
@@ -107,7 +109,7 @@ def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfi
     L0, F0, z0 = st.leader, st.follower, st.ctrl
     tmap = jax.tree_util.tree_map
     v, w, zr = stage1
-    zr = tmap(lambda r: jnp.where(bad, 0.0, r), zr)
+    zr = tmap(lambda r: where(bad, 0.0, r), zr)
     vl, wl = leader_inputs(sc.leader, t_k)
     k1 = (pose_rate(L0, vl, wl), pose_rate(F0, v, w), zr)
 
@@ -126,13 +128,13 @@ def _rk4_closed_loop(st: SimState, stage1, bad, t_k, sc: Scenario, cfg: SimConfi
         v, w, zr, _ = controller_rates(controller, obs_c, _where(sbad, ref[1], zp), sc, cfg)
         v, w, zr = _materialize_floats((v, w, zr))
         in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
-        code = jnp.where(code != 0, code, jnp.where(_all_finite((v, w, zr)),
-                                                    jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
-        ev = jnp.where(ev != 0, ev, jnp.where(bad, 0, code))
+        code = where(code != 0, code, where(_all_finite((v, w, zr)),
+                                                    where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
+        ev = where(ev != 0, ev, where(bad, 0, code))
         ok = ~bad & (ev == 0)
-        v = jnp.where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
-        w = jnp.where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
-        zr = tmap(lambda r: jnp.where(ok, r, 0.0), zr)
+        v = where(ok, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
+        w = where(ok, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
+        zr = tmap(lambda r: where(ok, r, 0.0), zr)
         vl, wl = leader_inputs(sc.leader, t_k + h)
         k = (pose_rate(Lp, vl, wl), pose_rate(Fp, v, w), zr)
         acc = tmap(lambda a, b: a + weight * b, acc, k)
@@ -191,10 +193,10 @@ def step(st: SimState, run: dict, sc: Scenario, cfg: SimConfig, controller, ref)
            "pixel": jnp.stack([tr.m, tr.n]), "error": e, "status": status,
            # the controls applied from t_k: 0 from the event on (a collision inside the period, or a
            # delayed command at the event instant, was not kept)
-           "control": jnp.stack([jnp.where(go, va, 0.0), jnp.where(go, wa, 0.0)]),
+           "control": jnp.stack([where(go, va, 0.0), where(go, wa, 0.0)]),
            # the scenario's own internal state (a failed one's controller was fed ``ref``)
            **{k_: getattr(st.ctrl, k_, aux[k_]) for k_ in ("beta", "h_hat", "vartheta_hat")},
-           "f": jnp.where(bad, 0.0, aux["f"]), "sel": jnp.where(bad, -1, aux["sel"])}
+           "f": where(bad, 0.0, aux["f"]), "sel": where(bad, -1, aux["sel"])}
     return new, run, rec
 
 
@@ -212,8 +214,8 @@ def _command(st, obs, bad, alive, ev, sc, cfg, controller, ref):
     # A finite but absurd command (near det G = 0 the law asks for 1e16 m/s) would make
     # the RK4 step overflow; it is an event of its own, before anything is integrated.
     in_range = (jnp.abs(v) <= CONTROL_RANGE[0]) & (jnp.abs(w) <= CONTROL_RANGE[1])
-    ev = jnp.where(ev != 0, ev, jnp.where(_all_finite((v, w, new_int)),
-                                          jnp.where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
+    ev = where(ev != 0, ev, where(_all_finite((v, w, new_int)),
+                                          where(in_range, 0, CONTROL_RANGE_CODE), NONFINITE))
     rb = sc.robots
     if cfg.training:   # only a non-finite value stops the integration; commands clipped to the range
         go = alive & _all_finite((v, w, new_int))
@@ -222,8 +224,8 @@ def _command(st, obs, bad, alive, ev, sc, cfg, controller, ref):
     else:
         go = alive & (ev == 0)
     # Failed or frozen scenarios integrate u = 0 (so nothing non-finite is ever computed).
-    v = jnp.where(go, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
-    w = jnp.where(go, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
+    v = where(go, jnp.clip(v, -rb.v_max, rb.v_max), 0.0)
+    w = where(go, jnp.clip(w, -rb.omega_max, rb.omega_max), 0.0)
     return v, w, new_int, aux, ev, go
 
 
@@ -244,18 +246,18 @@ def _integrate(st, cmd, ev, go, alive, t_k, sc, cfg, controller, ref):
         # a collision at an integration step inside the period (the last one is the next
         # instant's state, checked there with every event): design §6
         hit = poses[2]
-        return Lp, Fp, jnp.where((hit == 0) & (j < S - 1), _collision(Lp, Fp, sc), hit)
+        return Lp, Fp, where((hit == 0) & (j < S - 1), _collision(Lp, Fp, sc), hit)
 
     if cfg.continuous:
         newL, newF, new_int, ev_stage = _rk4_closed_loop(st, (va, wa, new_int), ~go, t_k, sc, cfg, controller, ref)
-        ev = jnp.where(ev != 0, ev, ev_stage)
+        ev = where(ev != 0, ev, ev_stage)
         go = alive & (ev == 0)
-        ev = jnp.where(go & ~_all_finite(new_int), NONFINITE, ev)
+        ev = where(go & ~_all_finite(new_int), NONFINITE, ev)
     elif S == 1:
         newL, newF = sub(0, (st.leader, st.follower))
     else:
         newL, newF, hit = jax.lax.fori_loop(0, S, sub, (st.leader, st.follower, jnp.asarray(0, jnp.int32)))
-        ev = jnp.where(go & (hit != 0), hit, ev)
+        ev = where(go & (hit != 0), hit, ev)
     return newL, newF, new_int, ev, go
 
 
@@ -270,21 +272,21 @@ def _commit(st, new_values, ev, go, alive, t_k, cfg):
     # The integrated state is checked too (the leader's: a schedule too fast for dt): the
     # scenario ends as nonfinite at t_k and keeps its last finite state, instead of carrying
     # inf/nan into the next instant.
-    ev = jnp.where(go & ~_all_finite((newF, newL)), NONFINITE, ev)
+    ev = where(go & ~_all_finite((newF, newL)), NONFINITE, ev)
     if cfg.training:   # the first event is recorded; the state goes on while it is finite
         go = go & _all_finite((newF, newL))
         fail = alive & (((st.status == OK) & (ev != 0)) | ~go)
-        ev = jnp.where(go, ev, NONFINITE)
+        ev = where(go, ev, NONFINITE)
     else:
         fail = alive & (ev != 0)
         go = alive & (ev == 0)
 
-    status = jnp.where(fail, ev, st.status)
+    status = where(fail, ev, st.status)
     new = SimState(
         leader=_where(go, newL, st.leader), follower=_where(go, newF, st.follower),
         ctrl=_where(go, new_int, st.ctrl), k=st.k + 1, status=status,
-        event_time=jnp.where(fail, t_k, st.event_time),
-        v_prev=jnp.where(go, va, st.v_prev), w_prev=jnp.where(go, wa, st.w_prev), queue=jnp.where(go, queue, st.queue),
+        event_time=where(fail, t_k, st.event_time),
+        v_prev=where(go, va, st.v_prev), w_prev=where(go, wa, st.w_prev), queue=where(go, queue, st.queue),
         key=new_key)
     if cfg.training:
         # values go on after the first event, derivatives do not: the unfrozen law past an

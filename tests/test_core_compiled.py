@@ -64,3 +64,29 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
     assert per <= MAX_STEP_BYTES, (f"the step's kernels move {per:.0f} bytes per scenario (> {MAX_STEP_BYTES}): "
                                    "a value re-read by many kernels, or a new stored intermediate")
 
+
+
+def test_case2_step_traces_without_nested_jits():
+    """The step calls ``_math.where``, not ``jnp.where``: jnp.where's body is a nested jit,
+    one sub-program per call (~300 in a Case II step), each differentiated, transposed and
+    lowered on its own under a gradient (design §9). The few library jits left (clip,
+    round, searchsorted) are counted so that a new one shows here."""
+    import jax
+    import ftibvs_jax as fj
+    sc, cfg, _ = fj.load("case2")
+    cfg = cfg.replace(duration=3 * cfg.control_period, record_every=0)
+    jaxpr = jax.make_jaxpr(lambda s: fj.rollout(s, cfg)[1])(sc)
+    names = []
+
+    def walk(j):
+        for e in j.eqns:
+            if e.primitive.name in ("jit", "pjit"):
+                names.append(e.params["name"])
+            for p in e.params.values():
+                for q in (p if isinstance(p, (list, tuple)) else [p]):
+                    inner = getattr(q, "jaxpr", q)
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+    walk(jaxpr.jaxpr)
+    assert len(names) >= 1 and "_where" not in names, names      # >= 1: the walk reached the step
+    assert len(names) <= 20, names

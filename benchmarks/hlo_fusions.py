@@ -81,7 +81,8 @@ def fusion_table(dump_dir):
                     srcs[cur][where.get(int(fr.group(1)), "?")] += 1
     rows = []
     for line in text.splitlines():
-        m = re.search(r"%([\w.\-]+) = [^ ]+ fusion\(.*calls=%([\w.\-]+)", line)
+        # the shape of a multi-output fusion is a tuple, with spaces
+        m = re.search(r"%([\w.\-]+) = (?:\([^)]*\)|[^ ]+) fusion\(.*calls=%([\w.\-]+)", line)
         if not m:
             continue
         name, comp = m.groups()

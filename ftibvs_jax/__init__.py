@@ -21,8 +21,10 @@ Matplotlib (``plotting``, ``animate``) is never imported here.
 from ._version import __version__
 
 from .devices import cpu_cores, default_at_import as _default_devices, use_cpu_cores
+from .devices import multi_output_fusion_at_import as _default_fusion
 
 _default_devices()      # one CPU device per core, before anything starts JAX (devices.py)
+_default_fusion()       # XLA:CPU's multi-output fusion, likewise (devices.py)
 
 from . import baselines, io, metrics, study
 from .config import SimConfig

@@ -13,6 +13,17 @@ leaving JAX's choice alone, when
 
 ``use_cpu_cores(n)`` does the same by hand (before any JAX computation). Only the CPU
 backend is affected: on a GPU host the GPUs are the devices.
+
+The same import turns on XLA:CPU's multi-output fusion (``multi_output_fusion_at_import``),
+which this jaxlib leaves off: kernels that read the same values are merged into one kernel
+with several outputs, and a producer is no longer copied into each consumer. The step is
+bound by the memory its kernels move (design §9, rule 4), and this cuts it by ~28 % (Case
+II, float32: 4,942 -> 3,564 bytes per scenario and instant): 1.35-1.5x the float32
+throughput, 1.1x the float64, the results equal to rounding (not bit-identical: kernels
+are emitted differently). It is skipped when the backend already runs, when ``XLA_FLAGS``
+already sets ``xla_backend_extra_options`` (the user's choice), when a GPU or TPU plugin is
+installed and ``JAX_PLATFORMS`` is not ``cpu`` (the extra options go to every backend;
+measured on CPU only), or with ``FTIBVS_MULTI_OUTPUT_FUSION=0``.
 """
 from __future__ import annotations
 
@@ -27,6 +38,16 @@ def cpu_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:      # not Linux
         return os.cpu_count() or 1
+
+
+def _accelerator_possible() -> bool:
+    """Whether JAX may start a GPU or TPU backend: a plugin (``jax_plugins``, the CUDA/ROCm
+    wheels, libtpu) is installed and ``JAX_PLATFORMS`` does not pin the CPU."""
+    if os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu":
+        return False
+    import importlib.util
+    return any(importlib.util.find_spec(m) is not None
+               for m in ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin", "libtpu"))
 
 
 def _backend_started() -> bool:
@@ -48,6 +69,24 @@ def use_cpu_cores(n: int | None = None) -> int:
         return 0
     jax.config.update("jax_num_cpu_devices", n)
     return n
+
+
+MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+
+
+def multi_output_fusion_at_import() -> bool:
+    """What ``import ftibvs_jax`` does to ``XLA_FLAGS``: appends ``MULTI_OUTPUT_FUSION``
+    unless the backend runs, ``XLA_FLAGS`` has ``xla_backend_extra_options`` already, or
+    ``FTIBVS_MULTI_OUTPUT_FUSION`` is ``0``. Returns whether it did."""
+    env = os.environ.get("FTIBVS_MULTI_OUTPUT_FUSION", "").strip()
+    if env not in ("", "0", "1"):
+        raise ValueError(f"FTIBVS_MULTI_OUTPUT_FUSION must be 0 (XLA's default fusion) or 1 (multi-output "
+                         f"fusion, the default), got {env!r}")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if env == "0" or "xla_backend_extra_options" in flags or _accelerator_possible() or _backend_started():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION}".strip()
+    return True
 
 
 def default_at_import() -> int:

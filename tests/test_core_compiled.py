@@ -18,17 +18,22 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MAX_FUSION_OPS = 260
-# All fusions of one Case II step together (the program at B = 256): 5,211 ops when every
-# value read by many kernels is stored once (design §4, rule 2); 9,540 when the new poses
-# were not, and their RK4 step (~130 ops) was recomputed in each of ~40 state and metric
-# updates (half the throughput). A producer chain duplicated again shows here first.
-MAX_TOTAL_OPS = 6500
+# All fusions of one Case II program together (B = 256). Without XLA:CPU's multi-output
+# fusion XLA copies cheap producer chains into every consumer: 5,211 ops when every value
+# read by many kernels is stored once (design §9, rule 2), 9,540 when the new poses were
+# not and their RK4 step (~130 ops) was recomputed in each of ~40 state and metric
+# updates (half the throughput), 4,847 with the finiteness verdict stored. With it (the
+# default since session 9, ftibvs_jax/devices.py) nothing is copied: 2,144 ops. The cap
+# fails if the fusion is lost (FTIBVS_MULTI_OUTPUT_FUSION=0, or a jaxlib that drops the
+# option) or a chain is duplicated again.
+MAX_TOTAL_OPS = 3000
 # Bytes the step's kernels read and write per scenario and instant (float32). The step is
 # bound by this traffic, not by arithmetic: Case II (then ~6,400 B), Case I and the float64
 # program all ran at the same ~21-25 GB/s on the 2-core machine, so float64 costs 2x and
 # the hand-fused step, which moves ~2,400 B, is ~2x faster (design §9, rule 4). 4,942 B
-# since the finiteness verdict is stored (6,407 B before: the test fails on that code).
-MAX_STEP_BYTES = 5600
+# since the finiteness verdict is stored (6,407 B before: the test fails on that code);
+# 3,568 B with multi-output fusion (kernels that read the same values merged).
+MAX_STEP_BYTES = 4300
 
 _SCRIPT = """
 import json, shutil
@@ -36,9 +41,11 @@ from benchmarks import hlo_fusions as H
 d = H.dump("benchmarks.targets:case2_f32_small")
 rows = H.fusion_table(d)
 moved = H.traffic(d)
+step = [f for f, _, _ in H._busiest(d)[0][2]]
 shutil.rmtree(d, ignore_errors=True)
 print("ROWS " + json.dumps([(n, k, v, o) for n, k, _, v, o, _ in rows]))
 print("MOVED " + json.dumps(moved))
+print("STEP " + json.dumps(step))
 """
 
 
@@ -56,7 +63,10 @@ def test_case2_step_kernels_are_small_vectorised_and_not_outlined():
     assert total <= MAX_TOTAL_OPS, f"the step's fusions hold {total} ops (> {MAX_TOTAL_OPS}): a shared value is recomputed in its consumers"
     outlined = [(n, k) for n, k, v, o in rows if o > 0]
     assert not outlined, f"fusions with outlined per-element functions (scalar code): {outlined}"
-    scalar = [(n, k) for n, k, v, o in rows if v == 0 and k >= 60]
+    # (the step's kernels: one that runs once per rollout, before the scan, may be scalar)
+    step = set(json.loads([x for x in r.stdout.splitlines() if x.startswith("STEP ")][0][5:]))
+    assert len(step) > 50
+    scalar = [(n, k) for n, k, v, o in rows if v == 0 and k >= 60 and n in step]
     assert not scalar, f"large fusions without vector instructions: {scalar}"
     comp, n, rd, wr = json.loads([x for x in r.stdout.splitlines() if x.startswith("MOVED ")][0][6:])
     per = (rd + wr) / 256                      # the target's batch

@@ -227,7 +227,9 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     st0, run0 = run_of(sc, cfg)
     st1, run1 = run_of(sc, cfg.replace(event_time=True))
     assert int(st0.status) == int(st1.status) != 0 and run0.event_frac is None
-    np.testing.assert_allclose(np.asarray(run1.ints), np.asarray(run0.ints), rtol=1e-12)   # (fusion rounding)
+    # (rounding: the two programs' kernels are fused differently; 1e-10 measured with
+    # multi-output fusion, ftibvs_jax/devices.py)
+    np.testing.assert_allclose(np.asarray(run1.ints), np.asarray(run0.ints), rtol=1e-9)
     frac = float(run1.event_frac)
     assert 0.0 < frac < 1.0
     # the worst normalised margins of the last ok instant and the event instant, recorded

@@ -20,6 +20,11 @@ against; not part of the repository) to the one-device rounds: column "fused ref
     PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 256 4096 32768 --alldev
     PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 4096 --alldev --reference ../shared/perf-reference
     PYTHONPATH=. python benchmarks/bench_rollout.py --sizes 4096 65536 1048576 --no-numpy   # a GPU
+    PYTHONPATH=. python benchmarks/bench_rollout.py --fusion-ab 3 --no-numpy --no-numba --reference DIR
+
+``--fusion-ab N`` times the one-device programs with XLA:CPU's multi-output fusion off and on
+(``FTIBVS_MULTI_OUTPUT_FUSION=0`` / ``1``, design §9 rule 5) in N alternating pairs of worker
+processes (the option is read when the backend starts, so it cannot change inside one).
 """
 from __future__ import annotations
 
@@ -142,6 +147,30 @@ def _table(res, sizes, dtypes, title):
                   + (f" {c2 / v['fused ref']:12.2f}" if fused else ""))
 
 
+def _fusion_ab(a):
+    """Print, per alternating pair, each program's rate with multi-output fusion off -> on."""
+    print(f"# multi-output fusion off -> on, one device, million scenario-steps/s (best of {a.rounds} "
+          f"rounds per process), {a.fusion_ab} alternating pairs")
+    keep = os.environ.get("FTIBVS_MULTI_OUTPUT_FUSION")
+    try:
+        for i in range(a.fusion_ab):
+            pair = []
+            for flag in ("0", "1"):
+                os.environ["FTIBVS_MULTI_OUTPUT_FUSION"] = flag
+                res = {}
+                for dt in a.dtypes:
+                    res.update(_spawn(a, dt))
+                pair.append(res)
+            print(f"pair {i + 1}: " + "; ".join(f"{k} {pair[0][k]:.2f} -> {pair[1].get(k, float('nan')):.2f}"
+                                                for k in sorted(pair[0])), flush=True)
+    finally:
+        if keep is None:
+            os.environ.pop("FTIBVS_MULTI_OUTPUT_FUSION", None)
+        else:
+            os.environ["FTIBVS_MULTI_OUTPUT_FUSION"] = keep
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096])
@@ -153,12 +182,16 @@ def main(argv=None):
     ap.add_argument("--alldev", action="store_true", help="also shard over all devices (cores on CPU)")
     ap.add_argument("--reference", default=None, metavar="DIR",
                     help="also time a hand-fused step from DIR/run.py (_jax_roll) on one device")
+    ap.add_argument("--fusion-ab", type=int, default=0, metavar="N",
+                    help="N alternating pairs of one-device runs with multi-output fusion off / on")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
         print("RESULT " + json.dumps(worker(a.sizes, a.worker, a.steps_scale, a.rounds,
                                             not a.no_numpy, not a.no_numba, a.alldev, a.reference)))
         return 0
+    if a.fusion_ab:
+        return _fusion_ab(a)
     import jax
     backend = jax.default_backend()
     dev = jax.devices()[0]

@@ -2,8 +2,9 @@
 
 - random valid scenarios (perturbations of Case II, 3 s, float32 and float64): no NaN or
   inf in any metric, the status agrees with the event time and the ok count, and the
-  gradient w.r.t. every gain is finite. Each dtype compiles ONE batched value-and-grad
-  program, reused by every example (the examples are batches of B scenarios);
+  gradient w.r.t. every gain is finite (float64 through the plain reverse pass, float32
+  through the checkpointed one). Each dtype compiles ONE batched value-and-grad program,
+  reused by every example (the examples are batches of B scenarios);
 - random scenario files: a written scenario (any name, description, marks, leaf values,
   SimConfig) always reloads to the identical pytree, config and meta;
 - random hostile configs and files: the loaders raise ValueError, never another type.
@@ -34,7 +35,12 @@ SIM = settings(max_examples=3, deadline=None, database=None, derandomize=True,
 # random valid scenarios: one compiled program per dtype
 # --------------------------------------------------------------------------------------
 BASE, BASE_CFG, _ = fj.load("case2")
-CFG = {dt: BASE_CFG.replace(duration=3.0, record_every=0, dtype=dt) for dt in ("float64", "float32")}
+# float64: the default (plain) reverse pass; float32: the checkpointed one every shipped tuning
+# config uses (rematerialisation recomputes the same forward values, so it computes the same
+# gradient: tests/test_core_gradients.py checks checkpointed = plain). Checkpointed, the
+# float32 program compiles in ~half the time (measured, float64: 21.8 s -> 12.7 s to build).
+CFG = {dt: BASE_CFG.replace(duration=3.0, record_every=0, dtype=dt, checkpoint=ck)
+       for dt, ck in (("float64", False), ("float32", True))}
 B = 16
 GAINS = tuple(SHAPES["gains"])
 N = BASE.n_obstacles

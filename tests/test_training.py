@@ -46,14 +46,21 @@ def test_total_error_transform_matches_numpy_and_its_partials(e):
 
 
 def _case2(**kw):
+    """Case II over 4.5 s (every rollout of the module: one duration, so the exact-law and
+    training programs of ``_run`` compile once each for the event-free and the failing runs)."""
     sc, cfg, _ = fj.load("case2")
-    return sc, cfg.replace(**{"duration": 3.5, "dt": 0.01, "control_period": 0.01, "record_every": 0, **kw})
+    return sc, cfg.replace(**{"duration": 4.5, "dt": 0.01, "control_period": 0.01, "record_every": 0, **kw})
+
+
+# One jitted rollout for the module (cfg static): the tests asking for the same config and
+# shapes share its compiled program instead of compiling their own lambda.
+_run = jax.jit(lambda s, c: fj.rollout(s, c), static_argnums=1)
 
 
 def test_training_rollout_without_events_is_the_exact_law():
     sc, cfg = _case2()
-    st_e, run_e, _ = jax.jit(lambda s: fj.rollout(s, cfg))(sc)
-    st_t, run_t, _ = jax.jit(lambda s: fj.rollout(s, cfg.replace(training=True)))(sc)
+    st_e, run_e, _ = _run(sc, cfg)
+    st_t, run_t, _ = _run(sc, cfg.replace(training=True))
     assert int(st_e.status) == int(st_t.status) == 0
     np.testing.assert_allclose(np.asarray(run_t.ints), np.asarray(run_e.ints), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(run_t.mins), np.asarray(run_e.mins), rtol=1e-12)
@@ -69,8 +76,8 @@ def failing():
 
 def test_training_rollout_records_the_event_and_goes_on(failing):
     sc, cfg = failing
-    st_e, run_e, _ = jax.jit(lambda s: fj.rollout(s, cfg))(sc)
-    st_t, run_t, _ = jax.jit(lambda s: fj.rollout(s, cfg.replace(training=True)))(sc)
+    st_e, run_e, _ = _run(sc, cfg)
+    st_t, run_t, _ = _run(sc, cfg.replace(training=True))
     assert int(st_e.status) != 0 and int(run_e.n_ok) < cfg.n_control       # frozen at its event
     assert int(st_t.status) != 0 and np.isfinite(float(st_t.event_time))    # recorded ...
     assert int(run_t.n_ok) == cfg.n_control                                 # ... and integrated to the end
@@ -93,9 +100,12 @@ def test_training_gradient_is_finite_after_an_event_and_exact_before(failing):
     assert np.isfinite(float(g(1.0, sc, tcfg)))
     ok, ocfg = _case2()[0], tcfg                            # the event-free Case II, the same program
     ad = float(g(1.0, ok, ocfg))
-    f = jax.jit(cost, static_argnums=2)
+
+    def f(k1):      # cost, from the module's training rollout (compiled by the test above)
+        ints = np.asarray(_run(ok.replace(gains=ok.gains.replace(K1=ok.gains.K1 * k1)), ocfg)[1].ints)
+        return float(np.sum(ints[:4]) + np.sum(ints[8:]))
     h = 1e-5
-    fd = (float(f(1.0 + h, ok, ocfg)) - float(f(1.0 - h, ok, ocfg))) / (2 * h)
+    fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
     assert ad == pytest.approx(fd, rel=1e-5)
 
 
@@ -223,16 +233,16 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     margin crossed 0 inside the event's period (checked against the recorded margins), and
     the event time t_{k-1} + frac T_c is differentiable (AD = central differences)."""
     sc, cfg = failing
-    run_of = jax.jit(lambda s, c: fj.rollout(s, c)[:2], static_argnums=1)
-    st0, run0 = run_of(sc, cfg)
-    st1, run1 = run_of(sc, cfg.replace(event_time=True))
+    ecfg = cfg.replace(event_time=True)
+    st0, run0 = _run(sc, cfg)[:2]                  # the exact-law program of the tests above
+    st1, run1 = _run(sc, ecfg)[:2]
     assert int(st0.status) == int(st1.status) != 0 and run0.event_frac is None
     np.testing.assert_allclose(np.asarray(run1.ints), np.asarray(run0.ints), rtol=1e-12)   # (fusion rounding)
     frac = float(run1.event_frac)
     assert 0.0 < frac < 1.0
     # the worst normalised margins of the last ok instant and the event instant, recorded
     rec_cfg = cfg.replace(record_every=1)
-    _, _, rec = jax.jit(lambda s: fj.rollout(s, rec_cfg))(sc)
+    _, _, rec = _run(sc, rec_cfg)
     k = int(run0.n_ok)
     from ftibvs_jax.metrics import MARGIN_SCALES
     sc_f = MARGIN_SCALES
@@ -251,8 +261,11 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
         st, run = fj.rollout(s, cfg.replace(event_time=True))[:2]
         return (run.n_ok - 1 + run.event_frac) * cfg.control_period
     ad = float(jax.jit(jax.jacfwd(t_event))(1.0))
-    f = jax.jit(t_event)
-    fd = lambda h: (float(f(1.0 + h)) - float(f(1.0 - h))) / (2 * h)
+
+    def f(v):       # t_event from the event-time program above (st1, run1): no compile of its own
+        run = _run(sc.replace(leader=sc.leader.replace(v=sc.leader.v * v)), ecfg)[1]
+        return (int(run.n_ok) - 1 + float(run.event_frac)) * cfg.control_period
+    fd = lambda h: (f(1.0 + h) - f(1.0 - h)) / (2 * h)
     assert ad != 0.0 and ad == pytest.approx(fd(1e-8), rel=1e-4)
     # ... and only locally: at h = 1e-3 the event time moves 60x less than the derivative
     # says (the rough landscape of design §8; measured: AD 2112 s, FD(1e-3) 31.5 s)

@@ -50,8 +50,12 @@ def _readings(n_fields=4, N=O.UNROLL_MAX + 1):
 
 @pytest.mark.parametrize("tau,st", [(0.0, False), (0.05, False)])   # (straight-through composes these two)
 def test_selection_vector_equals_unrolled(monkeypatch, tau, st):
+    """Fields of 5 obstacles, the vector form forced (UNROLL_MAX = 4): its code does not
+    depend on N, while the unrolled form's soft order is N x N pairs of unrolled code (at
+    N = 9 its compile was most of this file's time)."""
     sc, _ = to_jax(R.load("case2"))
-    bd, li = sc.boundary, _readings()
+    bd, li = sc.boundary, _readings(8, 5)
+    monkeypatch.setattr(O, "UNROLL_MAX", 4)
 
     def run():      # traced anew on each call: UNROLL_MAX is read at trace time
         def act(li_, k):

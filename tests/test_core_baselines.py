@@ -112,12 +112,16 @@ def test_every_controller_runs_under_jit_vmap_grad(name):
     if name not in ("ibvs", "linear"):  # the other ablations share linear's code path; grad compiles are slow
         return
 
+    # the checkpointed reverse pass (as tuning takes it): the same derivative rules, and about
+    # half the plain pass's compile time
+    gcfg = cfg.replace(checkpoint=True)
+
     def cost(scale):
         if isinstance(c, baselines.ClassicalIBVS):
             ctl, s = c.replace(lam=c.lam * scale), sc
         else:
             ctl, s = c, sc.replace(gains=sc.gains.replace(K1=sc.gains.K1 * scale))
-        _, run, _ = fj.rollout(s, cfg, ctl)
+        _, run, _ = fj.rollout(s, gcfg, ctl)
         return run.get("ise_m") + run.get("ise_n")
 
     g = jax.jit(jax.grad(cost))(1.0)

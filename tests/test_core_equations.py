@@ -152,18 +152,22 @@ def test_mu_and_projection_branches_match_reference():
     lower, upper = (np.asarray(x) for x in boundary.bounds31(sc.boundary))
     eps = float(sc.boundary.epsilon)
     branches = set()
+
+    @jax.jit        # one compilation for the 100 states (op by op they took ~10 s)
+    def rates(L, F, cos_l, sin_l, beta):
+        li = obstacles.lidar(L[0], L[1], F[0], F[1], cos_l, sin_l, sc.obstacles)
+        act = obstacles.activate(li, sc.robots.r_f, sc.boundary, sc.gains.kappa_p)
+        mu_j = boundary.mu(beta, act, sc.gains, sc.boundary)
+        return mu_j, boundary.project_rate(beta, mu_j, sc.boundary)
     for L, F in _random_poses(rng, 100, sc):
         beta = rng.uniform(-lower - eps, upper + eps)
         band = rng.random(4) < 0.5  # half the leaves inside the eps bands at either end
         ends = np.where(rng.random(4) < 0.5, upper + rng.uniform(0, eps, 4), -lower - rng.uniform(0, eps, 4))
         beta = np.where(band, ends, beta)
         ot = R.obstacle_terms(d, L, F)
-        li = obstacles.lidar(L[0], L[1], F[0], F[1], np.cos(L[2]), np.sin(L[2]), sc.obstacles)
-        act = obstacles.activate(li, sc.robots.r_f, sc.boundary, sc.gains.kappa_p)
-        mu_j = boundary.mu(jnp.asarray(beta), act, sc.gains, sc.boundary)
+        mu_j, bd_j = rates(jnp.asarray(L), jnp.asarray(F), np.cos(L[2]), np.sin(L[2]), jnp.asarray(beta))
         mu_r = R.mu(d, beta, ot)
         np.testing.assert_allclose(mu_j, mu_r, rtol=1e-11, atol=1e-11)
-        bd_j = boundary.project_rate(jnp.asarray(beta), mu_j, sc.boundary)
         np.testing.assert_allclose(bd_j, R.beta_dot(d, beta, mu_r), rtol=1e-11, atol=1e-11)
         p = (beta - upper) * (beta + lower) / (eps ** 2 + eps * (upper + lower))
         branches |= {("in" if pi <= 0 else "toward" if bi * mi <= 0 else "scaled")

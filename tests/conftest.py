@@ -32,21 +32,23 @@ if ROOT not in sys.path:
 # order, one at a time as a worker runs dry; the longest going first keeps the two workers
 # busy to the end (measured: one worker idle for the last 36 s when xdist's own order, by
 # number of tests, left test_core_compiled for last). Seconds per file on this 2-core
-# machine, from a full `-n auto` run with FTIBVS_TEST_TIMES set (below); a file not listed
-# counts as 5 s. A stale table only costs balance, never a test.
+# machine, from a full `-n auto` run with FTIBVS_TEST_TIMES set (below; last: a loaded run,
+# scaled by 0.55, less the savings measured per file since); a file not listed counts as
+# 5 s. A stale table only costs balance, never a test.
 _SECONDS = {
-    "test_tuning.py": 66, "test_core_gradients.py": 48, "test_properties.py": 42, "test_sweeps.py": 37,
-    "test_core_rollout.py": 36, "test_core_baselines.py": 31, "test_training.py": 29, "test_core_events.py": 27,
-    "test_surrogate.py": 17, "test_numba_step.py": 17, "test_falsify.py": 17, "test_docs.py": 16,
-    "test_animate.py": 15, "test_core_obstacles_vector.py": 15, "test_workflow.py": 14, "test_time.py": 13,
-    "test_devices.py": 13, "test_continuation.py": 11, "test_rare.py": 11, "test_core_equations.py": 10,
-    "test_core_compiled.py": 9, "test_sweeps_controllers.py": 9, "test_study.py": 9, "test_reliability_studies.py": 8,
-    "test_packaging.py": 7, "test_tables.py": 6, "test_figures.py": 5, "test_core_claims.py": 5, "test_windows.py": 4,
-    "test_hostile_files.py": 4, "test_core_blowup.py": 3, "test_reference_selfcheck.py": 3, "test_paths.py": 3,
-    "test_assumption1_all.py": 2, "test_design_obstacles.py": 1, "test_hostile_configs.py": 1, "test_design.py": 1,
-    "test_core_between_instants.py": 1, "test_units_and_vary.py": 1, "test_named_metrics.py": 1, "test_layers.py": 1,
-    "test_gradcheck.py": 1, "test_core_validation.py": 1, "test_reliability.py": 1, "test_search.py": 1,
-    "test_config_properties.py": 1, "test_sizes.py": 1, "test_help.py": 1, "test_config_groups.py": 1,
+    "test_tuning.py": 59, "test_core_rollout.py": 51, "test_core_gradients.py": 46, "test_properties.py": 37,
+    "test_core_baselines.py": 36, "test_training.py": 33, "test_sweeps.py": 33, "test_numba_step.py": 24,
+    "test_core_events.py": 21, "test_falsify.py": 20, "test_surrogate.py": 18, "test_animate.py": 17,
+    "test_devices.py": 15, "test_docs.py": 15, "test_study.py": 14, "test_rare.py": 14, "test_core_equations.py": 14,
+    "test_workflow.py": 13, "test_sweeps_controllers.py": 13, "test_core_obstacles_vector.py": 13,
+    "test_time.py": 12, "test_core_compiled.py": 12, "test_continuation.py": 10, "test_reliability_studies.py": 10,
+    "test_packaging.py": 10, "test_reference_selfcheck.py": 6, "test_tables.py": 5, "test_windows.py": 5,
+    "test_core_blowup.py": 5, "test_hostile_files.py": 5, "test_core_claims.py": 5, "test_figures.py": 5,
+    "test_paths.py": 4, "test_design.py": 3, "test_assumption1_all.py": 2, "test_design_obstacles.py": 2,
+    "test_layers.py": 2, "test_autodiff.py": 2, "test_core_validation.py": 2, "test_core_between_instants.py": 1,
+    "test_hostile_configs.py": 1, "test_units_and_vary.py": 1, "test_named_metrics.py": 1, "test_gradcheck.py": 1,
+    "test_reliability.py": 1, "test_search.py": 1, "test_config_properties.py": 1, "test_sizes.py": 1,
+    "test_help.py": 1, "test_config_groups.py": 1,
 }
 
 

@@ -26,14 +26,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def small_config(**over):
-    """A fixed-list config: two Case I scenarios, 0.5 s horizon, forward-mode gradient, 40
-    iterations (a few ms each: enough for test_killed_subprocess_resumes to kill a run of
-    the same config before its end; its rerun then shares this config's compiled programs)."""
+    """A fixed-list config: two Case I scenarios, 0.5 s horizon, forward-mode gradient."""
     d = {"name": "tiny",
          "params": {"tune": ["K1[0]", "K2[0]"], "transform": "log", "bounds": {"K1[0]": [0.1, 50.0]}},
          "objective": {"itae_m": 1.0, "ise_n": 0.5, "effort": 0.1, "pen_boundary": 0.1, "fail": 10.0},
          "train": {"scenarios": ["case1", "case1"], "sim": {"duration": 0.5, "checkpoint": True}},
-         "optimizer": {"lr": 0.1, "iters": 40, "grad_mode": "forward", "progress": False},
+         "optimizer": {"lr": 0.1, "iters": 4, "grad_mode": "forward", "progress": False},
          "cmaes": {"popsize": 4, "budget_factor": 2.0}}
     for k, v in over.items():
         d[k] = v
@@ -171,8 +169,18 @@ def test_gradient_finite_over_box_across_obstacles():
 
 
 # ---------------------------------------------------------------- training loop
+KILL_ITERS = 40     # a few ms each: test_killed_subprocess_resumes kills a run of them before its end
+
+
+def kill_config():
+    """small_config with KILL_ITERS iterations: test_train_resume_is_exact_and_logs compiles its
+    programs (the optimizer step is cached per optimizer options), the in-process rerun of
+    test_killed_subprocess_resumes reuses them."""
+    return small_config(optimizer=dict(small_config()["optimizer"], iters=KILL_ITERS))
+
+
 def test_train_resume_is_exact_and_logs(tmp_path):
-    cfg = small_config()
+    cfg = kill_config()
     full = train(cfg, tmp_path / "a")
     part = train(cfg, tmp_path / "b", stop_after=2)
     assert not part["finished"]
@@ -180,9 +188,9 @@ def test_train_resume_is_exact_and_logs(tmp_path):
     assert rest["finished"]
     np.testing.assert_allclose(rest["best_theta"], full["best_theta"], rtol=1e-12)
     la, lb = read_log(tmp_path / "a" / "log.csv"), read_log(tmp_path / "b" / "log.csv")
-    np.testing.assert_array_equal(lb["iter"], np.arange(40))
+    np.testing.assert_array_equal(lb["iter"], np.arange(KILL_ITERS))
     np.testing.assert_allclose(lb["loss"], la["loss"], rtol=1e-9)
-    assert la["rollouts"][-1] > 40 * 2 * 2 - 1          # >= 2 rollouts per scenario per gradient step
+    assert la["rollouts"][-1] > KILL_ITERS * 2 * 2 - 1          # >= 2 rollouts per scenario per gradient step
     assert set(la) >= {"grad_norm", "n_fail", "fail_rate", "p:K1[0]", "p:K2[0]"}
     assert la["loss"][-1] < la["loss"][0]
     tuned = json.loads((tmp_path / "a" / "tuned.json").read_text())
@@ -192,16 +200,15 @@ def test_train_resume_is_exact_and_logs(tmp_path):
 def test_killed_subprocess_resumes(tmp_path):
     """SIGKILL a CLI run after its second checkpoint; a rerun finishes it with a
     contiguous log. The rerun is the CLI's main() in this process (it can only resume from
-    the killed run's files, which this process never saw): the config is small_config's,
+    the killed run's files, which this process never saw): the config is kill_config(),
     whose programs test_train_resume_is_exact_and_logs compiled, instead of a second Python
     and JAX start and trace (~12 s)."""
     lines = ['name = "tiny"', "[params]", 'tune = ["K1[0]", "K2[0]"]', 'transform = "log"',
              'bounds = { "K1[0]" = [0.1, 50.0] }', "[objective]", "itae_m = 1.0", "ise_n = 0.5", "effort = 0.1",
              "pen_boundary = 0.1", "fail = 10.0", "[train]", 'scenarios = ["case1", "case1"]',
-             "sim = { duration = 0.5, checkpoint = true }", "[optimizer]", "lr = 0.1", "iters = 40",
+             "sim = { duration = 0.5, checkpoint = true }", "[optimizer]", "lr = 0.1", f"iters = {KILL_ITERS}",
              'grad_mode = "forward"', "progress = false", "[cmaes]", "enabled = false"]
     (tmp_path / "c.toml").write_text("\n".join(lines) + "\n")
-    assert load_config(tmp_path / "c.toml").raw["optimizer"]["iters"] == small_config()["optimizer"]["iters"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = tmp_path / "run"
     args = [str(tmp_path / "c.toml"), "--out", str(out), "--quiet", "--no-figures"]
@@ -220,11 +227,11 @@ def test_killed_subprocess_resumes(tmp_path):
         p.wait()
     assert p.returncode == -signal.SIGKILL
     n_logged = len(read_log(out / "log.csv")["iter"])
-    assert n_logged < 40, "the run finished before it was killed"
+    assert n_logged < KILL_ITERS, "the run finished before it was killed"
     from tuning.cli import main
     assert main(args) == 0
     log = read_log(out / "log.csv")
-    np.testing.assert_array_equal(log["iter"], np.arange(40))
+    np.testing.assert_array_equal(log["iter"], np.arange(KILL_ITERS))
     assert (out / "results.md").exists() and "gradient" in (out / "results.md").read_text()
 
 

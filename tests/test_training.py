@@ -256,7 +256,9 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     assert int(st0.status) == 3
     x0, x1 = worst(k - 1), worst(k)
     assert x0 > 0 >= x1
-    assert frac == pytest.approx(x0 / (x0 - x1), rel=1e-9)
+    # (x0 / (x0 - x1) magnifies the margins' rounding, which differs between the recording and
+    # the event-time program under multi-output fusion: 1.7e-9 measured)
+    assert frac == pytest.approx(x0 / (x0 - x1), rel=1e-8)
 
     def t_event(v):
         s = sc.replace(leader=sc.leader.replace(v=sc.leader.v * v))

@@ -24,7 +24,7 @@ from .devices import cpu_cores, default_at_import as _default_devices, use_cpu_c
 from .devices import multi_output_fusion_at_import as _default_fusion
 
 _default_devices()      # one CPU device per core, before anything starts JAX (devices.py)
-_default_fusion()       # XLA:CPU's multi-output fusion, likewise (devices.py)
+_default_fusion()       # XLA:CPU's multi-output fusion if FTIBVS_MULTI_OUTPUT_FUSION=1, likewise (devices.py)
 
 from . import baselines, io, metrics, study
 from .config import SimConfig

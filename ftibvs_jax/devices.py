@@ -14,18 +14,19 @@ leaving JAX's choice alone, when
 ``use_cpu_cores(n)`` does the same by hand (before any JAX computation). Only the CPU
 backend is affected: on a GPU host the GPUs are the devices.
 
-The same import turns on XLA:CPU's multi-output fusion (``multi_output_fusion_at_import``),
-which this jaxlib leaves off: kernels that read the same values are merged into one kernel
+With ``FTIBVS_MULTI_OUTPUT_FUSION=1`` the same import turns on XLA:CPU's multi-output
+fusion (``multi_output_fusion_at_import``; opt-in), which this jaxlib leaves off: kernels that read the same values are merged into one kernel
 with several outputs, and a producer is no longer copied into each consumer. The step is
 bound by the memory its kernels move (design §9, rule 4), and this cuts it by ~28 % (Case
 II, float32: 4,942 -> 3,564 bytes per scenario and instant). Measured (docs/results.md):
 the Case II float32 rollout 1.1x on one device and 1.1-1.4x on two, float64 at B = 4096
 0.9-1.0x, and the float64 gradient programs at B = 256 faster (forward 2.2x, reverse 1.1x,
-a JVP 1.2x); the results equal to rounding (not bit-identical: kernels are emitted
-differently). It is skipped when the backend already runs, when ``XLA_FLAGS``
+a JVP 1.2x), but the falsification's small forward-mode gradient step 1.7x slower; the
+results equal to rounding (not bit-identical: kernels are emitted differently). So it is
+not the default. It is skipped when the backend already runs, when ``XLA_FLAGS``
 already sets ``xla_backend_extra_options`` (the user's choice), when a GPU or TPU plugin is
 installed and ``JAX_PLATFORMS`` is not ``cpu`` (the extra options go to every backend;
-measured on CPU only), or with ``FTIBVS_MULTI_OUTPUT_FUSION=0``.
+measured on CPU only), and unless ``FTIBVS_MULTI_OUTPUT_FUSION=1``.
 """
 from __future__ import annotations
 
@@ -77,15 +78,16 @@ MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusi
 
 
 def multi_output_fusion_at_import() -> bool:
-    """What ``import ftibvs_jax`` does to ``XLA_FLAGS``: appends ``MULTI_OUTPUT_FUSION``
-    unless the backend runs, ``XLA_FLAGS`` has ``xla_backend_extra_options`` already, or
-    ``FTIBVS_MULTI_OUTPUT_FUSION`` is ``0``. Returns whether it did."""
+    """What ``import ftibvs_jax`` does to ``XLA_FLAGS``: with ``FTIBVS_MULTI_OUTPUT_FUSION=1``,
+    appends ``MULTI_OUTPUT_FUSION`` unless the backend runs, ``XLA_FLAGS`` has
+    ``xla_backend_extra_options`` already, or an accelerator plugin may start. Unset or
+    ``0``: nothing (XLA's default). Returns whether it appended."""
     env = os.environ.get("FTIBVS_MULTI_OUTPUT_FUSION", "").strip()
     if env not in ("", "0", "1"):
-        raise ValueError(f"FTIBVS_MULTI_OUTPUT_FUSION must be 0 (XLA's default fusion) or 1 (multi-output "
-                         f"fusion, the default), got {env!r}")
+        raise ValueError(f"FTIBVS_MULTI_OUTPUT_FUSION must be 0 (XLA's default fusion, the default) or 1 "
+                         f"(multi-output fusion), got {env!r}")
     flags = os.environ.get("XLA_FLAGS", "")
-    if env == "0" or "xla_backend_extra_options" in flags or _accelerator_possible() or _backend_started():
+    if env != "1" or "xla_backend_extra_options" in flags or _accelerator_possible() or _backend_started():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION}".strip()
     return True

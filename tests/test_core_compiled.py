@@ -22,18 +22,16 @@ MAX_FUSION_OPS = 260
 # fusion XLA copies cheap producer chains into every consumer: 5,211 ops when every value
 # read by many kernels is stored once (design §9, rule 2), 9,540 when the new poses were
 # not and their RK4 step (~130 ops) was recomputed in each of ~40 state and metric
-# updates (half the throughput), 4,847 with the finiteness verdict stored. With it (the
-# default since session 9, ftibvs_jax/devices.py) nothing is copied: 2,144 ops. The cap
-# fails if the fusion is lost (FTIBVS_MULTI_OUTPUT_FUSION=0, or a jaxlib that drops the
-# option) or a chain is duplicated again.
-MAX_TOTAL_OPS = 3000
+# updates (half the throughput), 4,847 with the finiteness verdict stored. With it
+# (FTIBVS_MULTI_OUTPUT_FUSION=1, ftibvs_jax/devices.py; opt-in) nothing is copied: 2,144.
+MAX_TOTAL_OPS = 6500
 # Bytes the step's kernels read and write per scenario and instant (float32). The step is
 # bound by this traffic, not by arithmetic: Case II (then ~6,400 B), Case I and the float64
 # program all ran at the same ~21-25 GB/s on the 2-core machine, so float64 costs 2x and
 # the hand-fused step, which moves ~2,400 B, is ~2x faster (design §9, rule 4). 4,942 B
 # since the finiteness verdict is stored (6,407 B before: the test fails on that code);
-# 3,568 B with multi-output fusion (kernels that read the same values merged).
-MAX_STEP_BYTES = 4300
+# 3,568 B with multi-output fusion (opt-in; kernels that read the same values merged).
+MAX_STEP_BYTES = 5600
 
 _SCRIPT = """
 import json, shutil

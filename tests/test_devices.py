@@ -71,19 +71,22 @@ def test_a_record_too_large_for_memory_is_refused_before_compiling(monkeypatch):
     api.check_memory(big.replace(record_every=0), 10 ** 6)          # metrics only: nothing recorded
 
 
-def test_import_turns_on_multi_output_fusion_unless_told_or_too_late(monkeypatch):
+def test_multi_output_fusion_is_opt_in_and_never_overrides(monkeypatch):
     """``multi_output_fusion_at_import`` (what ``import ftibvs_jax`` calls) appends the XLA:CPU
-    option to XLA_FLAGS; the user's own extra options, FTIBVS_MULTI_OUTPUT_FUSION=0, a
-    possible accelerator or a running backend leave XLA_FLAGS alone. (That the option takes
-    effect in a child process is tests/test_core_compiled.py's byte cap.)"""
+    option to XLA_FLAGS with FTIBVS_MULTI_OUTPUT_FUSION=1 only; the user's own extra
+    options, a possible accelerator or a running backend leave XLA_FLAGS alone. (That the
+    option takes effect: benchmarks/hlo_fusions.py's counts, docs/results.md.)"""
     monkeypatch.setattr(devices, "_backend_started", lambda: False)
     monkeypatch.setattr(devices, "_accelerator_possible", lambda: False)
-    monkeypatch.delenv("FTIBVS_MULTI_OUTPUT_FUSION", raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    monkeypatch.delenv("FTIBVS_MULTI_OUTPUT_FUSION", raising=False)
+    assert not devices.multi_output_fusion_at_import()                # the default: off
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+    monkeypatch.setenv("FTIBVS_MULTI_OUTPUT_FUSION", "1")
     assert devices.multi_output_fusion_at_import()
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false " + devices.MULTI_OUTPUT_FUSION
     assert not devices.multi_output_fusion_at_import()                # once only
-    for env, flags in (("0", ""), ("", "--xla_backend_extra_options=xla_cpu_flatten_after_fusion")):
+    for env, flags in (("0", ""), ("1", "--xla_backend_extra_options=xla_cpu_flatten_after_fusion")):
         monkeypatch.setenv("FTIBVS_MULTI_OUTPUT_FUSION", env)
         monkeypatch.setenv("XLA_FLAGS", flags)
         assert not devices.multi_output_fusion_at_import() and os.environ["XLA_FLAGS"] == flags

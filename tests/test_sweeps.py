@@ -296,39 +296,19 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _same_csv(a: bytes, b: bytes, rtol=1e-12):
-    """Two results.csv files with the same rows, columns and text cells, and numbers equal
-    to ``rtol`` (the sharded program's kernels are fused differently from the one-device
-    program's: float64 rounding, ~1e-15)."""
-    ra, rb = [r.split(",") for r in a.decode().splitlines()], [r.split(",") for r in b.decode().splitlines()]
-    assert len(ra) == len(rb) > 1 and ra[0] == rb[0], (ra[:1], rb[:1])
-    for i, (x, y) in enumerate(zip(ra, rb)):
-        assert len(x) == len(y), i
-        for c, u, v in zip(ra[0], x, y):
-            if u == v:
-                continue
-            try:
-                fu, fv = float(u), float(v)
-            except ValueError:
-                assert u == v, (i, c, u, v)
-                continue
-            assert abs(fu - fv) <= rtol * max(abs(fu), abs(fv)), (i, c, u, v)
-
-
 def _sharded_and_distributed_equal_one_device(resumed, env, tmp_path):
     """2 forced CPU devices in one process, and 2 processes under jax.distributed, give
-    the same CSV as the 1-device run of the resume test (same spec; chunks of 4 over 2
-    devices = the same per-device batch of 2 as the 1-device chunks of 2), in float64 to
-    1e-12: bit for bit until session 9, when multi-output fusion (ftibvs_jax/devices.py)
-    let XLA:CPU fuse the sharded program's kernels differently (float32 differed by ~1
-    ulp before already: the vectorised transcendental code differs with the layout)."""
+    the same CSV, bit for bit, as the 1-device run of the resume test (same spec; chunks
+    of 4 over 2 devices = the same per-device batch of 2 as the 1-device chunks of 2:
+    in float32 the vectorised transcendental code of XLA:CPU differs with the layout by
+    ~1 ulp, so the bitwise check is made in float64)."""
     spec = json.dumps(load_spec(str(resumed[0])).to_dict())
     one = (resumed[2] / "results.csv").read_bytes()
     e2 = subprocess_env(base=env, devices=2)
     r = subprocess.run([sys.executable, "-c", MULTI, spec, str(tmp_path), "local"], env=e2, cwd=ROOT,
                        capture_output=True, timeout=180)
     assert r.returncode == 0, r.stderr.decode()[-3000:]
-    _same_csv((tmp_path / "two" / "results.csv").read_bytes(), one)
+    assert (tmp_path / "two" / "results.csv").read_bytes() == one
     port = str(_free_port())
     procs = [subprocess.Popen([sys.executable, "-c", MULTI, spec, str(tmp_path), str(i), port], env=env,
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
@@ -336,4 +316,4 @@ def _sharded_and_distributed_equal_one_device(resumed, env, tmp_path):
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0, e.decode()[-3000:]
     assert len(list((tmp_path / "dist" / "chunks").glob("*.p1of2.npz"))) == 3
-    _same_csv((tmp_path / "dist" / "results.csv").read_bytes(), one)
+    assert (tmp_path / "dist" / "results.csv").read_bytes() == one

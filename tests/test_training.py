@@ -237,9 +237,7 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     st0, run0 = _run(sc, cfg)[:2]                  # the exact-law program of the tests above
     st1, run1 = _run(sc, ecfg)[:2]
     assert int(st0.status) == int(st1.status) != 0 and run0.event_frac is None
-    # (rounding: the two programs' kernels are fused differently; 1e-10 measured with
-    # multi-output fusion, ftibvs_jax/devices.py)
-    np.testing.assert_allclose(np.asarray(run1.ints), np.asarray(run0.ints), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(run1.ints), np.asarray(run0.ints), rtol=1e-12)   # (fusion rounding)
     frac = float(run1.event_frac)
     assert 0.0 < frac < 1.0
     # the worst normalised margins of the last ok instant and the event instant, recorded
@@ -256,9 +254,7 @@ def test_event_time_interpolates_the_crossing_and_has_the_finite_difference_grad
     assert int(st0.status) == 3
     x0, x1 = worst(k - 1), worst(k)
     assert x0 > 0 >= x1
-    # (x0 / (x0 - x1) magnifies the margins' rounding, which differs between the recording and
-    # the event-time program under multi-output fusion: 1.7e-9 measured)
-    assert frac == pytest.approx(x0 / (x0 - x1), rel=1e-8)
+    assert frac == pytest.approx(x0 / (x0 - x1), rel=1e-9)
 
     def t_event(v):
         s = sc.replace(leader=sc.leader.replace(v=sc.leader.v * v))

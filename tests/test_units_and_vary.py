@@ -28,6 +28,7 @@ def _with(sc, table, **kw):
     ("robots", {"h": np.asarray(300.0)}, "robots.h", "m"),
     ("camera", {"a_m": np.asarray(4.0)}, "camera.a_m", "px"),                  # a focal length in mm
     ("boundary", {"m_max": np.asarray(0.64)}, "boundary.m_max", "px"),         # an image width in m
+    ("robots", {"leader0": np.asarray([1.5e23, 0.0, 0.0])}, "robots.leader0", "m"),   # hostile harness, seed 14
 ])
 def test_implausible_field_names_field_value_unit_range_and_override(table, kw, field, unit):
     sc, cfg, _ = CASE1

@@ -20,8 +20,8 @@ _G_XMIN = 1.0 / 600.0
 def where(c, x, y):
     """``jnp.where(c, x, y)`` traced inline. ``jnp.where`` runs its body in a nested ``jit``:
     the step calls it ~300 times, and under a gradient each call is a sub-program that is
-    differentiated, transposed and lowered on its own (the Case II value-and-grad program:
-    trace + lower + compile ~27 % longer; design §9). The same promotion (``x`` and ``y`` to
+    differentiated, transposed and lowered on its own (the Case II value-and-grad program of
+    one checkpoint block: trace + lower + compile 9.3 s with it, 8.2 s without; design §9). The same promotion (``x`` and ``y`` to
     their result type, weak types respected) and broadcasting, then ``lax.select``."""
     x, y = jnp.asarray(x), jnp.asarray(y)
     if x.dtype != y.dtype:

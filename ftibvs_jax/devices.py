@@ -15,18 +15,18 @@ leaving JAX's choice alone, when
 backend is affected: on a GPU host the GPUs are the devices.
 
 With ``FTIBVS_MULTI_OUTPUT_FUSION=1`` the same import turns on XLA:CPU's multi-output
-fusion (``multi_output_fusion_at_import``; opt-in), which this jaxlib leaves off: kernels that read the same values are merged into one kernel
-with several outputs, and a producer is no longer copied into each consumer. The step is
-bound by the memory its kernels move (design §9, rule 4), and this cuts it by ~28 % (Case
-II, float32: 4,942 -> 3,564 bytes per scenario and instant). Measured (docs/results.md):
-the Case II float32 rollout 1.1x on one device and 1.1-1.4x on two, float64 at B = 4096
-0.9-1.0x, and the float64 gradient programs at B = 256 faster (forward 2.2x, reverse 1.1x,
-a JVP 1.2x), but the falsification's small forward-mode gradient step 1.7x slower; the
-results equal to rounding (not bit-identical: kernels are emitted differently). So it is
-not the default. It is skipped when the backend already runs, when ``XLA_FLAGS``
-already sets ``xla_backend_extra_options`` (the user's choice), when a GPU or TPU plugin is
-installed and ``JAX_PLATFORMS`` is not ``cpu`` (the extra options go to every backend;
-measured on CPU only), and unless ``FTIBVS_MULTI_OUTPUT_FUSION=1``.
+fusion (``multi_output_fusion_at_import``), which this jaxlib leaves off: kernels that read
+the same values are merged into one kernel with several outputs, and a producer is no
+longer copied into each consumer. It cuts the step's memory traffic (design §9, rules 4
+and 5) by ~28 % (Case II, float32: 4,942 -> 3,564 bytes per scenario and instant).
+Measured (docs/results.md): the Case II float32 rollout 1.1x on one device and 1.1-1.4x on
+two, float64 at B = 4096 0.8-1.0x, the float64 gradient programs at B = 256 faster
+(forward 2.2x, reverse 1.1x, a JVP 1.2x), but the falsification's small forward-mode
+gradient step 1.7x slower; the results equal to rounding (not bit-identical: kernels are
+emitted differently). So it is not the default. Even when asked for, it is skipped when
+the backend already runs, when ``XLA_FLAGS`` already sets ``xla_backend_extra_options``
+(the user's choice), or when a GPU or TPU plugin is installed and ``JAX_PLATFORMS`` is not
+``cpu`` (the extra options go to every backend; measured on CPU only).
 """
 from __future__ import annotations
 

@@ -32,3 +32,20 @@ def to_jax(d):
 def rel_err(a, b):
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def sub_jaxprs(eqn):
+    """The jaxprs nested in one equation's parameters (scan and cond bodies, jit, checkpoint)."""
+    for v in eqn.params.values():
+        for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+            inner = getattr(sub, "jaxpr", sub)
+            if hasattr(inner, "eqns"):
+                yield inner
+
+
+def all_eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in it, depth first."""
+    for e in jaxpr.eqns:
+        yield e
+        for inner in sub_jaxprs(e):
+            yield from all_eqns(inner)

@@ -83,18 +83,8 @@ def test_case2_step_traces_without_nested_jits():
     import ftibvs_jax as fj
     sc, cfg, _ = fj.load("case2")
     cfg = cfg.replace(duration=3 * cfg.control_period, record_every=0)
+    from tests._helpers import all_eqns
     jaxpr = jax.make_jaxpr(lambda s: fj.rollout(s, cfg)[1])(sc)
-    names = []
-
-    def walk(j):
-        for e in j.eqns:
-            if e.primitive.name in ("jit", "pjit"):
-                names.append(e.params["name"])
-            for p in e.params.values():
-                for q in (p if isinstance(p, (list, tuple)) else [p]):
-                    inner = getattr(q, "jaxpr", q)
-                    if hasattr(inner, "eqns"):
-                        walk(inner)
-    walk(jaxpr.jaxpr)
+    names = [e.params["name"] for e in all_eqns(jaxpr.jaxpr) if e.primitive.name in ("jit", "pjit")]
     assert len(names) >= 1 and "_where" not in names, names      # >= 1: the walk reached the step
     assert len(names) <= 20, names

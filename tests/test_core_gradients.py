@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import ftibvs_jax as fj
+from tests._helpers import sub_jaxprs
 
 GAINS = ("K1", "K2", "gamma1", "sigma1", "gamma2", "sigma2", "kappa_m", "kappa_n", "kappa_p", "k1", "k2")
 
@@ -100,11 +101,8 @@ def _remat_depths(jaxpr, depth=0):
         d = depth + (eq.primitive is remat_p)
         if d > depth:
             out.append(d)
-        for v in eq.params.values():
-            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    out += _remat_depths(inner, d)
+        for inner in sub_jaxprs(eq):
+            out += _remat_depths(inner, d)
     return out
 
 

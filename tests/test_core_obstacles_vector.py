@@ -8,7 +8,7 @@ import pytest
 
 import ftibvs_jax as fj
 from ftibvs_jax import obstacles as O
-from tests._helpers import rel_err, to_jax, variant
+from tests._helpers import all_eqns, rel_err, to_jax, variant
 from tests.reference import ftibvs_ref as R
 
 FAR = [[60.0, -40.0], [-70.0, 90.0], [0.0, 150.0], [120.0, 10.0], [-90.0, -80.0], [40.0, 200.0],
@@ -84,5 +84,5 @@ def test_hard_vector_selection_reduces_over_the_obstacles_three_times_a_side():
     sc, _ = to_jax(R.load("case2"))
     li = jax.tree_util.tree_map(lambda x: x[0], _readings(1, 32))
     jaxpr = jax.make_jaxpr(lambda li_: O.activate(li_, sc.robots.r_f, sc.boundary, 0.7))(li)
-    reductions = [e.primitive.name for e in jaxpr.jaxpr.eqns if e.primitive.name.startswith(("reduce_", "argm"))]
+    reductions = [e.primitive.name for e in all_eqns(jaxpr.jaxpr) if e.primitive.name.startswith(("reduce_", "argm"))]
     assert sorted(reductions) == ["reduce_min"] * 4 + ["reduce_or"] * 2, reductions
